@@ -1,0 +1,116 @@
+"""A small Python client for scripts: latest metrics, history, remote evaluate, live subscription."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from types import TracebackType
+from typing import Any
+
+import zenoh
+
+from common.keys import Keys
+from common.messages import ENCODING, MessageError, Metrics, pack, unpack_map
+from common.session import DEFAULT_ENDPOINT, ZenohOptions, open_session
+
+
+class QueryError(RuntimeError):
+    """A query got an error reply, or no reply in time."""
+
+
+def decode_payload(payload: zenoh.ZBytes, encoding: zenoh.Encoding | None) -> Any:
+    """A reply payload as Python data: msgpack or JSON by its encoding, else text."""
+    raw = payload.to_bytes()
+    kind = str(encoding) if encoding is not None else ""
+    if kind.startswith(ENCODING):
+        return unpack_map(raw)
+    if kind.startswith("application/json"):
+        return json.loads(raw)
+    try:
+        return unpack_map(raw)
+    except MessageError:
+        return raw.decode(errors="replace")
+
+
+def get(session: zenoh.Session, selector: str, payload: Any = None, timeout: float = 5.0) -> list[Any]:
+    """Every reply to a get, decoded; an error reply raises QueryError with its reason."""
+    kwargs: dict[str, Any] = {"timeout": timeout}
+    if payload is not None:
+        kwargs["payload"] = pack(payload)
+        kwargs["encoding"] = zenoh.Encoding(ENCODING)
+    out = []
+    for reply in session.get(selector, **kwargs):
+        if reply.ok is not None:
+            out.append(decode_payload(reply.ok.payload, reply.ok.encoding))
+        else:
+            reason = reply.err.payload.to_string() if reply.err is not None else "error"
+            raise QueryError(f"{selector}: {reason}")
+    return out
+
+
+class Client:
+    """``with Client(rig="default", connect=["tcp/host:7447"]) as c: c.latest()``."""
+
+    def __init__(self, rig: str = "default", connect: list[str] | None = None, mode: str = "client") -> None:
+        self.keys = Keys(rig)
+        self._session = open_session(ZenohOptions(mode=mode, connect=connect or [DEFAULT_ENDPOINT]))
+        self._subscribers: list[zenoh.Subscriber[Any]] = []
+
+    def _one(self, selector: str, payload: Any = None, timeout: float = 5.0) -> Any:
+        replies = get(self._session, selector, payload, timeout)
+        if not replies:
+            raise QueryError(f"{selector}: no reply within {timeout} s (is the service up?)")
+        return replies[0]
+
+    def latest(self, timeout: float = 5.0) -> dict[str, Any]:
+        """The newest metrics."""
+        return dict(self._one(self.keys.of("quality", "latest"), timeout=timeout))
+
+    def history(self, n: int = 100, since: float | None = None, timeout: float = 5.0) -> list[dict[str, Any]]:
+        """Up to ``n`` recent metrics, oldest first, newer than ``since`` (a stamp) if given."""
+        params = f"n={n}" + (f";since={since!r}" if since is not None else "")
+        return list(self._one(f"{self.keys.of('quality', 'history')}?{params}", timeout=timeout)["metrics"])
+
+    def evaluate(self, grasp: dict[str, Any], timeout: float = 10.0) -> dict[str, Any]:
+        """Score a grasp description remotely (the ``evaluate`` contract)."""
+        return dict(self._one(self.keys.of("quality", "evaluate"), grasp, timeout))
+
+    def params(self, timeout: float = 5.0, **changes: Any) -> dict[str, Any]:
+        """Read the quality parameters; keyword arguments change them (``mu=0.4``)."""
+        return dict(self._one(self.keys.of("quality", "params"), changes or None, timeout))
+
+    def status(self, service: str, timeout: float = 5.0) -> dict[str, Any]:
+        return dict(self._one(self.keys.status(service), timeout=timeout))
+
+    def alive(self, timeout: float = 2.0) -> list[str]:
+        """Names of the services whose liveliness token is up."""
+        replies = self._session.liveliness().get(self.keys.alive_all, timeout=timeout)
+        return sorted(str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None)
+
+    def subscribe(self, callback: Callable[[dict[str, Any]], None]) -> zenoh.Subscriber[Any]:
+        """Call ``callback(metrics)`` for every published metrics message (malformed ones skipped)."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                msg = Metrics.decode(sample.payload.to_bytes())
+            except MessageError:
+                return
+            callback(msg.to_map())
+
+        sub = self._session.declare_subscriber(self.keys.metrics, on_sample)
+        self._subscribers.append(sub)
+        return sub
+
+    def close(self) -> None:
+        for sub in self._subscribers:
+            sub.undeclare()
+        self._subscribers.clear()
+        self._session.close()
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()

@@ -1,0 +1,231 @@
+"""The message contract: typed messages, msgpack encode/decode and validation (docs/protocol.md)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, TypeVar
+
+import msgpack
+
+VERSION = 1
+ENCODING = "application/msgpack"
+FINGERS = ("index", "middle", "ring", "thumb")
+N_JOINTS = 16
+_UNIT_QUAT_TOL = 1e-3  # |q| may differ from 1 by this much (float32 wire formats, rounding)
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid graspq message; the text names the field."""
+
+
+def pack(obj: Mapping[str, Any]) -> bytes:
+    """msgpack bytes of a map (floats as float64)."""
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def unpack_map(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
+    """Decode msgpack bytes to a map, raising MessageError for garbage or a non-map."""
+    try:
+        obj = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types for garbage
+        raise MessageError(f"payload: not msgpack ({exc.__class__.__name__})") from exc
+    if not isinstance(obj, dict):
+        raise MessageError(f"payload: expected a msgpack map, got {type(obj).__name__}")
+    return obj
+
+
+def number(value: Any, name: str) -> float:
+    """A finite real number (bool is refused)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise MessageError(f"{name}: expected a number, got {type(value).__name__}")
+    out = float(value)
+    if not math.isfinite(out):
+        raise MessageError(f"{name}: expected a finite number, got {out}")
+    return out
+
+
+def vector(value: Any, name: str, length: int) -> list[float]:
+    """A list of ``length`` finite numbers."""
+    if not isinstance(value, list | tuple):
+        raise MessageError(f"{name}: expected a list of {length} numbers, got {type(value).__name__}")
+    if len(value) != length:
+        raise MessageError(f"{name}: expected {length} numbers, got {len(value)}")
+    return [number(x, f"{name}[{i}]") for i, x in enumerate(value)]
+
+
+def integer(value: Any, name: str, minimum: int = 0) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise MessageError(f"{name}: expected an integer, got {type(value).__name__}")
+    if value < minimum:
+        raise MessageError(f"{name}: expected an integer >= {minimum}, got {value}")
+    return value
+
+
+def optional_map(value: Any, name: str) -> dict[str, Any] | None:
+    if value is None:
+        return None
+    if not isinstance(value, dict):
+        raise MessageError(f"{name}: expected a map, got {type(value).__name__}")
+    return value
+
+
+def header(obj: Mapping[str, Any]) -> tuple[float, int]:
+    """Check ``v`` and return ``(stamp, seq)``."""
+    if "v" not in obj:
+        raise MessageError("v: missing")
+    if obj["v"] != VERSION:
+        raise MessageError(f"v: unsupported version {obj['v']!r} (this build reads {VERSION})")
+    for name in ("stamp", "seq"):
+        if name not in obj:
+            raise MessageError(f"{name}: missing")
+    return number(obj["stamp"], "stamp"), integer(obj["seq"], "seq")
+
+
+def required(obj: Mapping[str, Any], name: str) -> Any:
+    if name not in obj:
+        raise MessageError(f"{name}: missing")
+    return obj[name]
+
+
+M = TypeVar("M", bound="Message")
+
+
+@dataclass
+class Message:
+    """Common header: ``stamp`` (s, source clock at capture) and ``seq``."""
+
+    KIND: ClassVar[str] = ""
+    stamp: float
+    seq: int
+
+    def body(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def to_map(self) -> dict[str, Any]:
+        return {"v": VERSION, "stamp": float(self.stamp), "seq": int(self.seq), **self.body()}
+
+    def encode(self) -> bytes:
+        return pack(self.to_map())
+
+    @classmethod
+    def from_map(cls: type[M], obj: Mapping[str, Any]) -> M:
+        raise NotImplementedError
+
+    @classmethod
+    def decode(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
+        """Parse and validate; raise MessageError naming the first bad field."""
+        return cls.from_map(unpack_map(payload))
+
+
+@dataclass
+class Joints(Message):
+    """``graspq/<rig>/hand/joints``: 16 joint angles (rad), index 0-3, middle 4-7, ring 8-11, thumb 12-15."""
+
+    KIND: ClassVar[str] = "joints"
+    position: list[float] = field(default_factory=list)
+    temperature: list[float] | None = None
+    status: dict[str, Any] | None = None
+
+    def body(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"position": [float(x) for x in self.position]}
+        if self.temperature is not None:
+            out["temperature"] = [float(x) for x in self.temperature]
+        if self.status is not None:
+            out["status"] = self.status
+        return out
+
+    @classmethod
+    def from_map(cls, obj: Mapping[str, Any]) -> Joints:
+        stamp, seq = header(obj)
+        position = vector(required(obj, "position"), "position", N_JOINTS)
+        temperature = obj.get("temperature")
+        if temperature is not None:
+            if not isinstance(temperature, list | tuple) or not temperature:
+                raise MessageError("temperature: expected a non-empty list of numbers")
+            temperature = vector(temperature, "temperature", len(temperature))
+        return cls(stamp, seq, position, temperature, optional_map(obj.get("status"), "status"))
+
+
+@dataclass
+class Forces(Message):
+    """``graspq/<rig>/tactile/forces``: per-finger [fx, fy, fz] (N) in that finger's sensor frame."""
+
+    KIND: ClassVar[str] = "forces"
+    fingers: dict[str, list[float]] = field(default_factory=dict)
+    overload: dict[str, bool] | None = None
+    status: dict[str, Any] | None = None
+
+    def body(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"fingers": {k: [float(x) for x in v] for k, v in self.fingers.items()}}
+        if self.overload is not None:
+            out["overload"] = {k: bool(v) for k, v in self.overload.items()}
+        if self.status is not None:
+            out["status"] = self.status
+        return out
+
+    @classmethod
+    def from_map(cls, obj: Mapping[str, Any]) -> Forces:
+        stamp, seq = header(obj)
+        raw = required(obj, "fingers")
+        if not isinstance(raw, dict) or not raw:
+            raise MessageError("fingers: expected a non-empty map of finger name to [fx, fy, fz]")
+        fingers: dict[str, list[float]] = {}
+        for name, value in raw.items():
+            if name not in FINGERS:
+                raise MessageError(f"fingers: unknown finger {name!r} (expected one of {FINGERS})")
+            fingers[name] = vector(value, f"fingers.{name}", 3)
+        overload = optional_map(obj.get("overload"), "overload")
+        if overload is not None:
+            for name, flag in overload.items():
+                if not isinstance(flag, bool):
+                    raise MessageError(f"overload.{name}: expected true or false")
+        return cls(stamp, seq, fingers, overload, optional_map(obj.get("status"), "status"))
+
+
+@dataclass
+class Pose(Message):
+    """``graspq/<rig>/tracker/pose``: receiver position (m) and unit quaternion [w, x, y, z]."""
+
+    KIND: ClassVar[str] = "pose"
+    position: list[float] = field(default_factory=list)
+    orientation: list[float] = field(default_factory=list)
+    station: int = 1
+
+    def body(self) -> dict[str, Any]:
+        return {
+            "position": [float(x) for x in self.position],
+            "orientation": [float(x) for x in self.orientation],
+            "station": int(self.station),
+        }
+
+    @classmethod
+    def from_map(cls, obj: Mapping[str, Any]) -> Pose:
+        stamp, seq = header(obj)
+        position = vector(required(obj, "position"), "position", 3)
+        orientation = vector(required(obj, "orientation"), "orientation", 4)
+        norm = math.sqrt(sum(x * x for x in orientation))
+        if abs(norm - 1.0) > _UNIT_QUAT_TOL:
+            raise MessageError(f"orientation: expected a unit quaternion, norm is {norm:.6g}")
+        station = integer(obj.get("station", 1), "station", minimum=1)
+        return cls(stamp, seq, position, orientation, station)
+
+
+@dataclass
+class Metrics(Message):
+    """``graspq/<rig>/quality/metrics``: see docs/protocol.md; the body is checked loosely here."""
+
+    KIND: ClassVar[str] = "metrics"
+    data: dict[str, Any] = field(default_factory=dict)
+
+    def body(self) -> dict[str, Any]:
+        return dict(self.data)
+
+    @classmethod
+    def from_map(cls, obj: Mapping[str, Any]) -> Metrics:
+        stamp, seq = header(obj)
+        data = {k: v for k, v in obj.items() if k not in ("v", "stamp", "seq")}
+        if "unit" not in data:
+            raise MessageError("unit: missing")
+        return cls(stamp, seq, data)

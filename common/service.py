@@ -1,0 +1,292 @@
+"""The service runner: logging, signals, the Zenoh session, status queryable and liveliness token."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from types import FrameType, TracebackType
+from typing import Any, TypeVar
+
+import zenoh
+
+from common.keys import Keys, check_rig
+from common.messages import ENCODING, VERSION, Message, pack
+from common.session import ZenohOptions, add_zenoh_args, open_session, zenoh_options
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ServiceConfig:
+    """Fields every service shares; each service's config extends this."""
+
+    rig: str = "default"
+    zenoh: ZenohOptions = field(default_factory=ZenohOptions)
+    log_level: str = "INFO"
+    # Set by tests (or an embedding program) to stop a service run in a thread.
+    stop: threading.Event | None = field(default=None, repr=False, compare=False)
+
+
+class Counters:
+    """Thread-safe counters: ``received``, ``published`` and ``dropped`` by reason."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._counts: Counter[str] = Counter()
+        self._dropped: Counter[str] = Counter()
+        self._last_warn: dict[str, float] = {}
+
+    def inc(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self._counts[name] += n
+
+    def drop(self, reason: str, detail: str = "", logger: logging.Logger | None = None) -> None:
+        """Count a dropped input; log it at most once a second per reason (one line per burst)."""
+        now = time.monotonic()
+        with self._lock:
+            self._dropped[reason] += 1
+            count = self._dropped[reason]
+            quiet = now - self._last_warn.get(reason, -1e9) < 1.0
+            if not quiet:
+                self._last_warn[reason] = now
+        if not quiet:
+            (logger or log).warning("dropped (%s, %d so far): %s", reason, count, detail)
+
+    def get(self, name: str) -> int:
+        with self._lock:
+            return self._counts[name]
+
+    def dropped(self, reason: str | None = None) -> int:
+        with self._lock:
+            return sum(self._dropped.values()) if reason is None else self._dropped[reason]
+
+    def snapshot(self) -> dict[str, Any]:
+        with self._lock:
+            out: dict[str, Any] = dict(self._counts)
+            out.setdefault("received", 0)
+            out.setdefault("published", 0)
+            out["dropped"] = dict(self._dropped)
+            return out
+
+
+class Service:
+    """One running graspq service: a context manager owning its Zenoh session.
+
+    On enter it opens the session (retrying until the router answers), declares the liveliness
+    token ``graspq/<rig>/@alive/<name>`` and the queryable ``graspq/<rig>/<name>/status``.
+    On exit it undeclares them and closes the session; closing is idempotent.
+    """
+
+    def __init__(self, name: str, config: ServiceConfig) -> None:
+        self.name = name
+        self.config = config
+        self.keys = Keys(config.rig)
+        self.stop = config.stop if config.stop is not None else threading.Event()
+        self.counters = Counters()
+        self.log = logging.getLogger(f"graspq.{name}")
+        self._state = "starting"
+        self._detail = ""
+        self._device: dict[str, Any] = {}
+        self._extra: dict[str, Callable[[], Any]] = {}
+        self._started = time.monotonic()
+        self._lock = threading.Lock()
+        self._declared: list[Any] = []
+        self._session: zenoh.Session | None = None
+        self._old_handlers: dict[int, Any] = {}
+
+    # lifecycle -------------------------------------------------------------------------
+    def __enter__(self) -> Service:
+        self._install_signal_handlers()
+        self._session = open_session(self.config.zenoh, stop=self.stop, retry=True)
+        session = self._session
+        self._declared.append(session.liveliness().declare_token(self.keys.alive(self.name)))
+        self._declared.append(session.declare_queryable(self.keys.status(self.name), self._answer_status))
+        self.log.info(
+            "%s up on rig %r (zenoh %s, %s)",
+            self.name,
+            self.config.rig,
+            self.config.zenoh.mode,
+            ", ".join(self.config.zenoh.endpoints()) or "no endpoints",
+        )
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self.stop.set()
+        declared, self._declared = self._declared, []
+        for entity in reversed(declared):
+            with contextlib.suppress(zenoh.ZError):
+                entity.undeclare()
+        session, self._session = self._session, None
+        if session is not None:
+            session.close()
+            self.log.info("%s stopped", self.name)
+        self._restore_signal_handlers()
+
+    def _install_signal_handlers(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
+
+        def handler(signum: int, frame: FrameType | None) -> None:
+            self.log.info("%s: %s, stopping", self.name, signal.Signals(signum).name)
+            self.stop.set()
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._old_handlers[sig] = signal.signal(sig, handler)
+
+    def _restore_signal_handlers(self) -> None:
+        for sig, old in self._old_handlers.items():
+            signal.signal(sig, old)
+        self._old_handlers.clear()
+
+    # zenoh ----------------------------------------------------------------------------
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise RuntimeError(f"{self.name}: the service is not open")
+        return self._session
+
+    def declare(self, entity: Any) -> Any:
+        """Keep a declared subscriber/queryable alive until close."""
+        self._declared.append(entity)
+        return entity
+
+    def publisher(self, key: str, *, drop: bool = False) -> zenoh.Publisher:
+        """A msgpack publisher; ``drop`` lets a congested stream lose its oldest samples."""
+        congestion = zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK
+        pub = self.session.declare_publisher(
+            key, encoding=zenoh.Encoding(ENCODING), congestion_control=congestion
+        )
+        return self.declare(pub)
+
+    def publish(self, pub: zenoh.Publisher, msg: Message | dict[str, Any]) -> None:
+        pub.put(msg.encode() if isinstance(msg, Message) else pack(msg))
+        self.counters.inc("published")
+
+    def connected(self) -> bool:
+        """True while a client sees a router (peers and routers are always connected)."""
+        if self.config.zenoh.mode != "client":
+            return True
+        try:
+            return bool(list(self.session.info.routers_zid()))
+        except (zenoh.ZError, RuntimeError):
+            return False
+
+    def wait(self, timeout: float) -> bool:
+        """Sleep up to ``timeout`` s; True when a stop was requested."""
+        return self.stop.wait(timeout)
+
+    # status ---------------------------------------------------------------------------
+    def set_state(self, state: str, detail: str = "") -> None:
+        with self._lock:
+            changed = (state, detail) != (self._state, self._detail)
+            self._state, self._detail = state, detail
+        if changed:
+            level = logging.WARNING if state in ("degraded", "error") else logging.INFO
+            self.log.log(level, "state %s%s", state, f": {detail}" if detail else "")
+
+    @property
+    def state(self) -> str:
+        return self._state
+
+    def set_device(self, **info: Any) -> None:
+        with self._lock:
+            self._device.update(info)
+
+    def add_status(self, name: str, provider: Callable[[], Any]) -> None:
+        """Add a field computed at query time to the status reply."""
+        self._extra[name] = provider
+
+    def status(self) -> dict[str, Any]:
+        with self._lock:
+            out: dict[str, Any] = {
+                "v": VERSION,
+                "service": self.name,
+                "rig": self.config.rig,
+                "state": self._state,
+                "detail": self._detail,
+                "uptime": time.monotonic() - self._started,
+                "pid": os.getpid(),
+                "stamp": time.time(),
+                "device": dict(self._device),
+            }
+        out["counters"] = self.counters.snapshot()
+        for name, provider in self._extra.items():
+            out[name] = provider()
+        return out
+
+    def _answer_status(self, query: zenoh.Query) -> None:
+        try:
+            query.reply(query.key_expr, pack(self.status()), encoding=zenoh.Encoding(ENCODING))
+        except Exception as exc:  # a status reply must never take the service down
+            self.log.warning("status query failed: %s", exc)
+
+
+# command-line plumbing ------------------------------------------------------------------
+def add_common_args(parser: argparse.ArgumentParser) -> None:
+    """``--rig``, ``--log-level`` and the Zenoh flags."""
+    parser.add_argument(
+        "--rig", default=os.environ.get("GRASPQ_RIG", "default"), help="rig name (GRASPQ_RIG)"
+    )
+    parser.add_argument("--log-level", default=os.environ.get("GRASPQ_LOG_LEVEL", "INFO"))
+    add_zenoh_args(parser)
+
+
+def common_config(args: argparse.Namespace) -> dict[str, Any]:
+    """ServiceConfig fields from parsed flags; ValueError names the bad field."""
+    level = str(args.log_level).upper()
+    if level not in ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"):
+        raise ValueError(f"--log-level: {args.log_level!r} is not a logging level")
+    return {"rig": check_rig(args.rig), "zenoh": zenoh_options(args), "log_level": level}
+
+
+def setup_logging(level: str) -> None:
+    logging.basicConfig(
+        level=level,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+
+
+C = TypeVar("C", bound=ServiceConfig)
+
+
+def run(main: Callable[[C], int], config: C) -> int:
+    """Run a service's ``main(config)`` as a process: logging, and an exit code for any failure."""
+    setup_logging(config.log_level)
+    try:
+        return main(config)
+    except KeyboardInterrupt:
+        return 0
+    except Exception:
+        logging.getLogger("graspq").exception("service failed")
+        return 1
+
+
+def parse_or_exit(
+    parser: argparse.ArgumentParser,
+    build: Callable[[argparse.Namespace], C],
+    argv: list[str] | None,
+) -> C:
+    """Parse flags and build a config; a ValueError becomes one sentence and exit code 2."""
+    args = parser.parse_args(argv)
+    try:
+        return build(args)
+    except ValueError as exc:
+        parser.exit(2, f"{parser.prog}: error: {exc}\n")

@@ -1,0 +1,114 @@
+"""Stream synchronisation: per-stream buffers sampled at another stream's stamp.
+
+Policy (docs/quality.md): every force sample is evaluated. Joints and pose are interpolated at the
+force stamp when the stamp falls between two of their samples, or the newest sample is held when the
+force is newer (the usual case: forces arrive at 1 kHz). A set exists only when each stream's sample
+is within ``max_age`` of the force stamp. ROS's approximate-time policy would use each pose once and
+so emit at most 120 sets a second, dropping most force samples.
+"""
+
+from __future__ import annotations
+
+import bisect
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+
+@dataclass(frozen=True)
+class Sampled:
+    """A stream's value at a requested stamp: ``value``, and ``age`` (s) of the data it came from."""
+
+    value: np.ndarray
+    age: float
+    interpolated: bool
+
+
+class StreamBuffer:
+    """Time-ordered samples of one stream, with duplicates and late arrivals handled.
+
+    ``add`` returns ``"ok"``, ``"reordered"`` (late but inserted in order), ``"duplicate"`` or
+    ``"too_old"`` (older than everything kept); the caller counts the last two as drops.
+    """
+
+    def __init__(self, name: str, maxlen: int = 512) -> None:
+        self.name = name
+        self.maxlen = maxlen
+        self._stamps: list[float] = []
+        self._seqs: list[int] = []
+        self._values: list[np.ndarray] = []
+        self._lock = threading.Lock()
+
+    def add(self, stamp: float, seq: int, value: np.ndarray) -> str:
+        with self._lock:
+            stamps = self._stamps
+            if not stamps or stamp > stamps[-1]:
+                stamps.append(stamp)
+                self._seqs.append(seq)
+                self._values.append(value)
+                outcome = "ok"
+            else:
+                i = bisect.bisect_left(stamps, stamp)
+                if i < len(stamps) and stamps[i] == stamp:
+                    return "duplicate"
+                if i == 0 and len(stamps) >= self.maxlen:
+                    return "too_old"
+                stamps.insert(i, stamp)
+                self._seqs.insert(i, seq)
+                self._values.insert(i, value)
+                outcome = "reordered"
+            if len(stamps) > self.maxlen:
+                del stamps[0], self._seqs[0], self._values[0]
+            return outcome
+
+    def newest_stamp(self) -> float | None:
+        with self._lock:
+            return self._stamps[-1] if self._stamps else None
+
+    def __len__(self) -> int:
+        return len(self._stamps)
+
+    def _bracket(self, stamp: float) -> tuple[int, int] | None:
+        """Indices (i0, i1) around ``stamp``; (n-1, n-1) when newer than all; None when empty/older."""
+        stamps = self._stamps
+        if not stamps or stamp < stamps[0]:
+            return None
+        i = bisect.bisect_left(stamps, stamp)
+        if i == len(stamps):
+            return i - 1, i - 1
+        if stamps[i] == stamp:
+            return i, i
+        return i - 1, i
+
+    def sample(self, stamp: float, max_age: float) -> Sampled | None:
+        """The value at ``stamp`` (None when no data within ``max_age`` of it)."""
+        with self._lock:
+            bracket = self._bracket(stamp)
+            if bracket is None:
+                return None
+            i0, i1 = bracket
+            t0, t1 = self._stamps[i0], self._stamps[i1]
+            v0, v1 = self._values[i0], self._values[i1]
+        if i0 == i1:
+            age = stamp - t0
+            return Sampled(v0, age, False) if age <= max_age else None
+        age = max(stamp - t0, t1 - stamp)
+        if age > max_age:
+            return None
+        return Sampled(self.interpolate(v0, v1, (stamp - t0) / (t1 - t0)), age, True)
+
+    def interpolate(self, v0: np.ndarray, v1: np.ndarray, s: float) -> np.ndarray:
+        """Linear interpolation, s in [0, 1]."""
+        return v0 + s * (v1 - v0)
+
+
+class PoseBuffer(StreamBuffer):
+    """Poses stored as [x, y, z, qw, qx, qy, qz]; position lerp, orientation slerp."""
+
+    def interpolate(self, v0: np.ndarray, v1: np.ndarray, s: float) -> np.ndarray:
+        position = v0[:3] + s * (v1[:3] - v0[:3])
+        rotations = Rotation.from_quat(np.stack([v0[3:], v1[3:]]), scalar_first=True)
+        quat = Slerp([0.0, 1.0], rotations)([s]).as_quat(scalar_first=True)[0]
+        return np.concatenate([position, quat])

@@ -1,0 +1,117 @@
+"""The quality service's configuration: YAML file < flags, every field checked with its name."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from common.kinematics import HandModel, mounts_from_config
+from services.quality.contacts import ContactModel, pose_matrix
+from services.quality.params import QualityParams
+from services.quality.service import QualityConfig
+
+SMOOTHING = ("none", "mean", "median")
+
+
+def load_yaml(path: str | None) -> dict[str, Any]:
+    if not path:
+        return {}
+    file = Path(path)
+    if not file.is_file():
+        raise ValueError(f"--config: no such file {path!r}")
+    try:
+        data = yaml.safe_load(file.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ValueError(f"--config: {path} is not valid YAML ({exc})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"--config: {path} must hold a mapping of settings")
+    return data
+
+
+def _number(data: dict[str, Any], name: str, default: float, low: float, prefix: str = "") -> float:
+    value = data.get(name, default)
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, int | float)
+        or not math.isfinite(value)
+        or value < low
+    ):
+        raise ValueError(f"{prefix}{name}: expected a number >= {low}, got {value!r}")
+    return float(value)
+
+
+def transform_of(entry: Any, name: str) -> np.ndarray:
+    """``{position: [x,y,z], orientation: [w,x,y,z]}`` -> 4x4."""
+    if not isinstance(entry, dict):
+        raise ValueError(f"{name}: expected {{position: [x, y, z], orientation: [w, x, y, z]}}")
+    position = entry.get("position", [0.0, 0.0, 0.0])
+    orientation = entry.get("orientation", [1.0, 0.0, 0.0, 0.0])
+    try:
+        p = np.asarray(position, dtype=np.float64)
+        q = np.asarray(orientation, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: position and orientation must be lists of numbers") from None
+    if p.shape != (3,) or q.shape != (4,) or not np.all(np.isfinite(p)) or not np.all(np.isfinite(q)):
+        raise ValueError(f"{name}: position needs 3 and orientation 4 finite numbers")
+    if abs(np.linalg.norm(q) - 1.0) > 1e-3:
+        raise ValueError(f"{name}.orientation: expected a unit quaternion [w, x, y, z]")
+    return pose_matrix(p, q)
+
+
+def build_config(data: dict[str, Any], common: dict[str, Any]) -> QualityConfig:
+    """A QualityConfig from merged settings (file values overridden by flags)."""
+    params = QualityParams().updated({k: data[k] for k in ("mu", "edges", "rho", "measures") if k in data})
+    contact_data = data.get("contact", {}) or {}
+    if not isinstance(contact_data, dict):
+        raise ValueError("contact: expected a mapping")
+    side = contact_data.get("hand", "right")
+    if side not in ("right", "left"):
+        raise ValueError(f"contact.hand: expected right or left, got {side!r}")
+    contact = ContactModel(
+        hand=HandModel.right() if side == "right" else HandModel.left(),
+        mounts=mounts_from_config(contact_data.get("mounts", {}) or {}),
+        dome_radius=_number(contact_data, "dome_radius", 0.012, 0.0, "contact."),
+        threshold=_number(contact_data, "threshold", 0.2, 0.0, "contact."),
+        max_angle=math.radians(_number(contact_data, "max_angle_deg", 75.0, 0.0, "contact.")),
+        palm_in_tracker=transform_of(contact_data.get("palm_in_tracker", {}), "contact.palm_in_tracker"),
+    )
+    smoothing = data.get("smoothing", "none")
+    if smoothing not in SMOOTHING:
+        raise ValueError(f"smoothing: expected one of {', '.join(SMOOTHING)}, got {smoothing!r}")
+    window = data.get("smoothing_window", 5)
+    if isinstance(window, bool) or not isinstance(window, int) or window < 1:
+        raise ValueError(f"smoothing_window: expected an integer >= 1, got {window!r}")
+    history = data.get("history", 1000)
+    if isinstance(history, bool) or not isinstance(history, int) or history < 1:
+        raise ValueError(f"history: expected an integer >= 1, got {history!r}")
+    reference = data.get("reference", [0.0, 0.0, 0.0])
+    try:
+        ref = tuple(float(x) for x in reference)
+    except (TypeError, ValueError):
+        raise ValueError("reference: expected [x, y, z] in metres") from None
+    if len(ref) != 3 or not all(math.isfinite(x) for x in ref):
+        raise ValueError("reference: expected [x, y, z] in metres")
+    max_rate = _number(data, "max_rate", 100.0, 0.1)
+    hand_receiver = data.get("hand_receiver") or {}
+    if not isinstance(hand_receiver, dict):
+        raise ValueError("hand_receiver: expected {key: ..., palm_in_receiver: {...}}")
+    return QualityConfig(
+        **common,
+        params=params,
+        contact=contact,
+        max_age=_number(data, "max_age", 0.05, 0.0),
+        max_rate=min(max_rate, 10000.0),
+        history=history,
+        smoothing=smoothing,
+        smoothing_window=window,
+        reference=(ref[0], ref[1], ref[2]),
+        hand_pose_key=hand_receiver.get("key"),
+        palm_in_hand_receiver=transform_of(
+            hand_receiver.get("palm_in_receiver", {}), "hand_receiver.palm_in_receiver"
+        ),
+        max_request=int(_number(data, "max_request", 65536, 1)),
+    )

@@ -1,0 +1,114 @@
+"""Contact points and forces in the object frame, from joints, fingertip forces and the object pose.
+
+Conventions (docs/quality.md): each OptoForce reading is the force the fingertip applies to the
+object, in that sensor's frame (+z out of the dome, compression positive). The contact lies on the
+dome sphere where the force direction leaves it: p = c + r * f / |f|. The object frame is the frame
+of the tracker receiver fixed to the object; the palm sits at a static, configured pose in the
+tracker frame (or is tracked by a second receiver).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from common.kinematics import HandModel, SensorMount, default_mounts
+from common.messages import FINGERS
+
+
+def pose_matrix(
+    position: Sequence[float] | np.ndarray, orientation_wxyz: Sequence[float] | np.ndarray
+) -> np.ndarray:
+    """4x4 homogeneous transform from a position and a [w, x, y, z] quaternion."""
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_quat(np.asarray(orientation_wxyz), scalar_first=True).as_matrix()
+    out[:3, 3] = position
+    return out
+
+
+def invert(transform: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    rot = transform[:3, :3].T
+    out[:3, :3] = rot
+    out[:3, 3] = -rot @ transform[:3, 3]
+    return out
+
+
+@dataclass
+class ContactModel:
+    """Sensor geometry and the frames needed to express contacts on the object.
+
+    ``palm_in_tracker``: 4x4 pose of the palm frame in the tracker (transmitter) frame.
+    ``threshold``: |f| (N) above which a finger is in contact (below it is sensor noise).
+    ``max_angle``: largest angle (rad) between the force and the sensor's +z for which the dome
+    reading is trusted (the paper: the sensor is precise only close to the tip).
+    """
+
+    hand: HandModel = field(default_factory=HandModel.right)
+    mounts: Mapping[str, SensorMount] = field(default_factory=default_mounts)
+    dome_radius: float = 0.012
+    threshold: float = 0.2
+    max_angle: float = np.deg2rad(75.0)
+    palm_in_tracker: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+
+@dataclass(frozen=True)
+class Contact:
+    """One fingertip contact in the object frame (metres, newtons)."""
+
+    finger: str
+    position: np.ndarray
+    force: np.ndarray
+    angle: float
+
+
+def object_from_palm(
+    model: ContactModel, pose: np.ndarray, palm_in_tracker: np.ndarray | None = None
+) -> np.ndarray:
+    """4x4 transform taking palm coordinates to object coordinates.
+
+    pose: (7,) object receiver [x, y, z, qw, qx, qy, qz] in the tracker frame.
+    """
+    tracker_obj = pose_matrix(pose[:3], pose[3:])
+    palm = model.palm_in_tracker if palm_in_tracker is None else palm_in_tracker
+    return invert(tracker_obj) @ palm
+
+
+def contacts(
+    model: ContactModel,
+    q: np.ndarray,
+    forces: Mapping[str, Sequence[float]],
+    pose: np.ndarray,
+    palm_in_tracker: np.ndarray | None = None,
+) -> tuple[list[Contact], dict[str, str]]:
+    """Contacts in the object frame and each finger's state.
+
+    q: (16,) joint angles; forces: finger -> (3,) sensor-frame force; pose: (7,) object pose.
+    States: ``contact``, ``no_contact`` (below threshold), ``outside_valid_region``, ``no_data``.
+    """
+    sensors = model.hand.sensor_frames(np.asarray(q, dtype=np.float64), model.mounts)  # (4, 4, 4)
+    to_object = object_from_palm(model, pose, palm_in_tracker)
+    found: list[Contact] = []
+    states: dict[str, str] = {}
+    for i, finger in enumerate(FINGERS):
+        if finger not in forces:
+            states[finger] = "no_data"
+            continue
+        f_sensor = np.asarray(forces[finger], dtype=np.float64)
+        magnitude = float(np.linalg.norm(f_sensor))
+        if magnitude <= model.threshold:
+            states[finger] = "no_contact"
+            continue
+        direction = f_sensor / magnitude
+        angle = float(np.arccos(np.clip(direction[2], -1.0, 1.0)))
+        if angle > model.max_angle:
+            states[finger] = "outside_valid_region"
+            continue
+        frame = to_object @ sensors[i]
+        point = frame[:3, 3] + model.dome_radius * (frame[:3, :3] @ direction)
+        found.append(Contact(finger, point, frame[:3, :3] @ f_sensor, angle))
+        states[finger] = "contact"
+    return found, states

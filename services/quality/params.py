@@ -1,0 +1,49 @@
+"""Run-time quality parameters (mu, edges, rho, measures), validated the same way from every source."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+KNOWN_MEASURES = ("sigma_min", "volume", "isotropy")
+
+
+@dataclass(frozen=True)
+class QualityParams:
+    """Friction coefficient, pyramid edges, torque scale rho (1/m) and extra measures."""
+
+    mu: float = 0.5
+    edges: int = 6
+    rho: float = 1.0
+    measures: tuple[str, ...] = field(default_factory=tuple)
+
+    def to_map(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["measures"] = list(self.measures)
+        return out
+
+    def updated(self, changes: dict[str, Any]) -> QualityParams:
+        """A copy with ``changes`` applied; ValueError names the bad field."""
+        if not isinstance(changes, dict):
+            raise ValueError('params: expected a map such as {"mu": 0.4}')
+        unknown = set(changes) - {"mu", "edges", "rho", "measures"}
+        if unknown:
+            raise ValueError(
+                f"params: unknown field {sorted(unknown)[0]!r} (known: mu, edges, rho, measures)"
+            )
+        mu = changes.get("mu", self.mu)
+        edges = changes.get("edges", self.edges)
+        rho = changes.get("rho", self.rho)
+        measures = changes.get("measures", list(self.measures))
+        if isinstance(mu, bool) or not isinstance(mu, int | float) or not math.isfinite(mu) or mu < 0:
+            raise ValueError(f"mu: expected a finite number >= 0, got {mu!r}")
+        if isinstance(edges, bool) or not isinstance(edges, int) or not 3 <= edges <= 64:
+            raise ValueError(f"edges: expected an integer from 3 to 64, got {edges!r}")
+        if isinstance(rho, bool) or not isinstance(rho, int | float) or not math.isfinite(rho) or rho <= 0:
+            raise ValueError(f"rho: expected a finite number > 0, got {rho!r}")
+        if isinstance(measures, str):
+            measures = [m for m in measures.split(",") if m]
+        if not isinstance(measures, list | tuple) or any(m not in KNOWN_MEASURES for m in measures):
+            raise ValueError(f"measures: expected a list from {KNOWN_MEASURES}, got {measures!r}")
+        return QualityParams(float(mu), int(edges), float(rho), tuple(measures))

@@ -1,0 +1,39 @@
+"""Score a set of measured contacts with the quality core: both models, unit and measured cases."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from services.quality.contacts import Contact
+from services.quality.params import QualityParams
+
+NOT_CLOSURE = {"q_lrw": 0.0, "q_lrw_sum": 0.0, "force_closure": False}
+
+
+def grasp_of(
+    contacts: Sequence[Contact], params: QualityParams, reference: Sequence[float]
+) -> dict[str, Any]:
+    """The ``evaluate`` input for these contacts (object frame)."""
+    grasp: dict[str, Any] = {
+        "mu": params.mu,
+        "edges": params.edges,
+        "rho": params.rho,
+        "reference": [float(x) for x in reference],
+        "contacts": [
+            {"position": [float(x) for x in c.position], "force": [float(x) for x in c.force]}
+            for c in contacts
+        ],
+    }
+    if params.measures:
+        grasp["measures"] = list(params.measures)
+    return grasp
+
+
+def score(contacts: Sequence[Contact], params: QualityParams, reference: Sequence[float]) -> dict[str, Any]:
+    """``{"unit": {...}, "measured": {...}, ...}`` as ``evaluate`` returns; zeros with no contact."""
+    from services.quality import evaluate
+
+    if not contacts:
+        return {"unit": dict(NOT_CLOSURE), "measured": dict(NOT_CLOSURE)}
+    return evaluate(grasp_of(contacts, params, reference))

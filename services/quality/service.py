@@ -1,0 +1,351 @@
+"""The quality service: synchronise joints, forces and pose; contacts; both hulls; publish and answer."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from common.messages import ENCODING, FINGERS, Forces, Joints, MessageError, Pose, pack, unpack_map
+from common.service import Service, ServiceConfig
+from common.sync import PoseBuffer, StreamBuffer
+from services.quality.contacts import Contact, ContactModel, contacts
+from services.quality.history import MetricsRing, parse_history_parameters
+from services.quality.params import QualityParams
+from services.quality.score import score
+
+STREAMS = ("joints", "forces", "pose")
+
+
+@dataclass
+class QualityConfig(ServiceConfig):
+    """Everything the quality service reads; see config/quality.yaml for the documented defaults."""
+
+    params: QualityParams = field(default_factory=QualityParams)
+    contact: ContactModel = field(default_factory=ContactModel)
+    max_age: float = 0.05  # s: joints and pose must be this close to the force stamp
+    max_rate: float = 100.0  # Hz: metrics published at most this often
+    history: int = 1000  # metrics kept for history queries
+    smoothing: str = "none"  # none | mean | median over the last `smoothing_window` force samples
+    smoothing_window: int = 5
+    reference: tuple[float, float, float] = (0.0, 0.0, 0.0)  # torque reference, object frame
+    hand_pose_key: str | None = None  # tracker key of a receiver on the hand, if one is used
+    palm_in_hand_receiver: np.ndarray = field(default_factory=lambda: np.eye(4))
+    max_request: int = 65536  # bytes accepted by the evaluate query
+
+
+def decode_request(query: zenoh.Query, cap: int) -> tuple[Any, bool]:
+    """A query's payload as an object, and whether it came as JSON; ValueError gives the reason."""
+    if query.payload is None:
+        raise ValueError("payload: missing (send a grasp description)")
+    raw = query.payload.to_bytes()
+    if len(raw) > cap:
+        raise ValueError(f"payload: {len(raw)} bytes is over the {cap}-byte limit")
+    encoding = str(query.encoding) if query.encoding is not None else ""
+    if encoding.startswith("application/msgpack"):
+        try:
+            return unpack_map(raw), False
+        except MessageError as exc:
+            raise ValueError(str(exc)) from None
+    try:
+        return json.loads(raw), True
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"payload: not JSON ({exc})") from None
+
+
+class QualityPipeline:
+    """Subscriptions feed buffers; one worker thread forms sets, scores them and publishes."""
+
+    def __init__(self, svc: Service, config: QualityConfig) -> None:
+        self.svc = svc
+        self.config = config
+        self.params = config.params
+        self.joints = StreamBuffer("joints")
+        self.pose = PoseBuffer("pose")
+        self.hand_pose = PoseBuffer("hand_pose")
+        self.ring = MetricsRing(config.history)
+        self._pending: Forces | None = None
+        self._recent: deque[Forces] = deque(maxlen=max(1, config.smoothing_window))
+        self._wake = threading.Event()
+        self._lock = threading.Lock()
+        self._last_rx: dict[str, float] = {}
+        self._ages: dict[str, float | None] = dict.fromkeys(STREAMS)
+        self._seq = 0
+        self._metrics_pub: zenoh.Publisher | None = None
+
+    # inputs: run on Zenoh's threads, so they only decode and store ----------------------------
+    def _received(self, stream: str, sample: zenoh.Sample, cls: type[Any]) -> Any:
+        self.svc.counters.inc("received")
+        self.svc.counters.inc(f"received_{stream}")
+        try:
+            msg = cls.decode(sample.payload.to_bytes())
+        except MessageError as exc:
+            self.svc.counters.drop(f"malformed_{stream}", str(exc), self.svc.log)
+            return None
+        self._last_rx[stream] = time.monotonic()
+        return msg
+
+    def _store(self, stream: str, buffer: StreamBuffer, stamp: float, seq: int, value: np.ndarray) -> None:
+        outcome = buffer.add(stamp, seq, value)
+        if outcome in ("duplicate", "too_old"):
+            self.svc.counters.drop(f"{outcome}_{stream}", f"stamp {stamp}", self.svc.log)
+        elif outcome == "reordered":
+            self.svc.counters.inc(f"reordered_{stream}")
+
+    def on_joints(self, sample: zenoh.Sample) -> None:
+        msg = self._received("joints", sample, Joints)
+        if msg is not None:
+            self._store("joints", self.joints, msg.stamp, msg.seq, np.asarray(msg.position))
+
+    def on_pose(self, sample: zenoh.Sample) -> None:
+        msg = self._received("pose", sample, Pose)
+        if msg is not None:
+            self._store("pose", self.pose, msg.stamp, msg.seq, np.asarray(msg.position + msg.orientation))
+
+    def on_hand_pose(self, sample: zenoh.Sample) -> None:
+        msg = self._received("hand_pose", sample, Pose)
+        if msg is not None:
+            value = np.asarray(msg.position + msg.orientation)
+            self._store("hand_pose", self.hand_pose, msg.stamp, msg.seq, value)
+
+    def on_forces(self, sample: zenoh.Sample) -> None:
+        msg = self._received("forces", sample, Forces)
+        if msg is None:
+            return
+        with self._lock:
+            if self._recent and msg.stamp <= self._recent[-1].stamp:
+                reason = "duplicate_forces" if msg.stamp == self._recent[-1].stamp else "late_forces"
+                self.svc.counters.drop(reason, f"stamp {msg.stamp}", self.svc.log)
+                return
+            self._recent.append(msg)
+            if self._pending is not None:
+                self.svc.counters.inc("coalesced_forces")  # newer sample arrived before evaluation
+            self._pending = msg
+        self._wake.set()
+
+    def on_params(self, sample: zenoh.Sample) -> None:
+        try:
+            changes = (
+                json.loads(sample.payload.to_bytes())
+                if not str(sample.encoding).startswith("application/msgpack")
+                else unpack_map(sample.payload.to_bytes())
+            )
+            self.set_params(changes)
+        except (ValueError, MessageError) as exc:
+            self.svc.counters.drop("bad_params", str(exc), self.svc.log)
+
+    def set_params(self, changes: dict[str, Any]) -> QualityParams:
+        self.params = self.params.updated(changes)
+        self.svc.log.info("params now %s", self.params.to_map())
+        return self.params
+
+    # queries ----------------------------------------------------------------------------------
+    def _reply(self, query: zenoh.Query, obj: Any, as_json: bool = False) -> None:
+        if as_json:
+            query.reply(query.key_expr, json.dumps(obj), encoding=zenoh.Encoding("application/json"))
+        else:
+            query.reply(query.key_expr, pack(obj), encoding=zenoh.Encoding(ENCODING))
+
+    def on_latest(self, query: zenoh.Query) -> None:
+        latest = self.ring.latest()
+        if latest is None:
+            query.reply_err(f"no metrics yet: {self.waiting_for()}")
+        else:
+            self._reply(query, latest)
+
+    def on_history(self, query: zenoh.Query) -> None:
+        try:
+            n, since = parse_history_parameters(str(query.parameters), self.config.history)
+        except ValueError as exc:
+            query.reply_err(str(exc))
+            return
+        self._reply(query, {"v": 1, "metrics": self.ring.history(n, since)})
+
+    def on_evaluate(self, query: zenoh.Query) -> None:
+        from services.quality import evaluate
+
+        try:
+            grasp, as_json = decode_request(query, self.config.max_request)
+            result = evaluate(grasp)
+        except ValueError as exc:
+            self.svc.counters.drop("bad_evaluate_request", str(exc), self.svc.log)
+            query.reply_err(str(exc))
+            return
+        self.svc.counters.inc("evaluate_requests")
+        self._reply(query, result, as_json)
+
+    def on_params_query(self, query: zenoh.Query) -> None:
+        try:
+            if query.payload is not None and query.payload.to_bytes():
+                changes, _ = decode_request(query, self.config.max_request)
+                self.set_params(changes)
+        except ValueError as exc:
+            query.reply_err(str(exc))
+            return
+        self._reply(query, self.params.to_map())
+
+    # the worker -------------------------------------------------------------------------------
+    def waiting_for(self) -> str:
+        stale = [s for s in STREAMS if self._ages.get(s) is None]
+        return "waiting for " + ", ".join(stale) if stale else "no set formed yet"
+
+    def stream_status(self) -> dict[str, Any]:
+        now = time.monotonic()
+        return {
+            s: {
+                "last_received_s_ago": (now - self._last_rx[s]) if s in self._last_rx else None,
+                "age_at_last_set": self._ages.get(s),
+            }
+            for s in (*STREAMS, "hand_pose")
+            if s != "hand_pose" or self.config.hand_pose_key
+        }
+
+    def smoothed(self, newest: Forces) -> dict[str, list[float]]:
+        if self.config.smoothing == "none":
+            return newest.fingers
+        with self._lock:
+            window = list(self._recent)
+        out = {}
+        for finger, value in newest.fingers.items():
+            rows = np.array([m.fingers[finger] for m in window if finger in m.fingers])
+            reduce = np.median if self.config.smoothing == "median" else np.mean
+            out[finger] = list(reduce(rows, axis=0)) if len(rows) else value
+        return out
+
+    def form_set(self, forces: Forces) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
+        """Joints and pose at the force stamp, or None (and status says which stream is stale)."""
+        t, bound = forces.stamp, self.config.max_age
+        q = self.joints.sample(t, bound)
+        pose = self.pose.sample(t, bound)
+        hand = self.hand_pose.sample(t, bound) if self.config.hand_pose_key else None
+        self._ages = {
+            "joints": q.age if q else None,
+            "forces": 0.0,
+            "pose": pose.age if pose else None,
+        }
+        stale = [name for name, s in (("joints", q), ("pose", pose)) if s is None]
+        if self.config.hand_pose_key and hand is None:
+            stale.append("hand_pose")
+        if stale:
+            newest = {"joints": self.joints.newest_stamp(), "pose": self.pose.newest_stamp()}
+            parts = []
+            for name in stale:
+                last = newest.get(name)
+                parts.append(
+                    f"{name} stale ({t - last:.3f} s old)" if last is not None else f"{name} stale (none)"
+                )
+            detail = ", ".join(parts)
+            self.svc.set_state("stale", detail)
+            self.svc.counters.inc("sets_skipped_stale")
+            return None
+        assert q is not None and pose is not None
+        palm = None
+        if hand is not None:
+            from services.quality.contacts import pose_matrix
+
+            palm = pose_matrix(hand.value[:3], hand.value[3:]) @ self.config.palm_in_hand_receiver
+        return q.value, pose.value, palm
+
+    def process(self, forces: Forces) -> dict[str, Any] | None:
+        started = time.perf_counter()
+        formed = self.form_set(forces)
+        if formed is None:
+            return None
+        q, pose, palm = formed
+        found, states = contacts(self.config.contact, q, self.smoothed(forces), pose, palm)
+        params = self.params
+        result = score(found, params, self.config.reference)
+        self._seq += 1
+        metrics: dict[str, Any] = {
+            "v": 1,
+            "stamp": forces.stamp,
+            "seq": self._seq,
+            **result,
+            "contacts": [contact_map(c) for c in found],
+            "fingers": states,
+            "overload": forces.overload or {},
+            "params": params.to_map(),
+            "age": {
+                "joints": self._ages["joints"],
+                "pose": self._ages["pose"],
+                "set": time.time() - forces.stamp,
+            },
+            "compute_time": time.perf_counter() - started,
+        }
+        self.svc.set_state("running")
+        return metrics
+
+    def run(self) -> None:
+        keys = self.svc.keys
+        self._metrics_pub = self.svc.publisher(keys.metrics)
+        min_interval = 1.0 / self.config.max_rate
+        next_time = 0.0
+        while not self.svc.stop.is_set():
+            if not self._wake.wait(0.1):
+                self._check_silence()
+                continue
+            now = time.monotonic()
+            if now < next_time and self.svc.wait(next_time - now):
+                break
+            with self._lock:
+                forces, self._pending = self._pending, None
+                self._wake.clear()
+            if forces is None:
+                continue
+            next_time = time.monotonic() + min_interval
+            try:
+                metrics = self.process(forces)
+            except (ValueError, np.linalg.LinAlgError) as exc:
+                self.svc.counters.drop("quality_error", str(exc), self.svc.log)
+                continue
+            if metrics is not None:
+                self.ring.add(metrics)
+                self.svc.publish(self._metrics_pub, metrics)
+
+    def _check_silence(self) -> None:
+        now = time.monotonic()
+        silent = [s for s in STREAMS if now - self._last_rx.get(s, -1e9) > max(1.0, 10 * self.config.max_age)]
+        if silent:
+            self.svc.set_state("stale", "no data on " + ", ".join(silent))
+
+
+def contact_map(contact: Contact) -> dict[str, Any]:
+    return {
+        "finger": contact.finger,
+        "position": [float(x) for x in contact.position],
+        "force": [float(x) for x in contact.force],
+        "angle": contact.angle,
+    }
+
+
+def main(config: QualityConfig) -> int:
+    """Run the quality service until SIGINT/SIGTERM (or ``config.stop``)."""
+    with Service("quality", config) as svc:
+        pipeline = QualityPipeline(svc, config)
+        keys = svc.keys
+        session = svc.session
+        svc.declare(session.declare_subscriber(keys.joints, pipeline.on_joints))
+        svc.declare(session.declare_subscriber(keys.forces, pipeline.on_forces))
+        svc.declare(session.declare_subscriber(keys.pose, pipeline.on_pose))
+        if config.hand_pose_key:
+            svc.declare(session.declare_subscriber(config.hand_pose_key, pipeline.on_hand_pose))
+        svc.declare(session.declare_subscriber(keys.of("quality", "params"), pipeline.on_params))
+        svc.declare(session.declare_queryable(keys.of("quality", "params"), pipeline.on_params_query))
+        svc.declare(session.declare_queryable(keys.of("quality", "latest"), pipeline.on_latest))
+        svc.declare(session.declare_queryable(keys.of("quality", "history"), pipeline.on_history))
+        svc.declare(session.declare_queryable(keys.of("quality", "evaluate"), pipeline.on_evaluate))
+        svc.add_status("streams", pipeline.stream_status)
+        svc.add_status("params", lambda: pipeline.params.to_map())
+        svc.set_device(
+            fingers=list(FINGERS),
+            hand=config.contact.hand.side if hasattr(config.contact.hand, "side") else "right",
+        )
+        svc.set_state("waiting", pipeline.waiting_for())
+        pipeline.run()
+    return 0
