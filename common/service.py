@@ -170,9 +170,7 @@ class Service:
     def publisher(self, key: str, *, drop: bool = False) -> zenoh.Publisher:
         """A msgpack publisher; ``drop`` lets a congested stream lose its oldest samples."""
         congestion = zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK
-        pub = self.session.declare_publisher(
-            key, encoding=zenoh.Encoding(ENCODING), congestion_control=congestion
-        )
+        pub = self.session.declare_publisher(key, encoding=zenoh.Encoding(ENCODING), congestion_control=congestion)
         return self.declare(pub)
 
     def publish(self, pub: zenoh.Publisher, msg: Message | dict[str, Any]) -> None:
@@ -233,7 +231,7 @@ class Service:
 
     def _answer_status(self, query: zenoh.Query) -> None:
         try:
-            query.reply(query.key_expr, pack(self.status()), encoding=zenoh.Encoding(ENCODING))
+            query.reply(self.keys.status(self.name), pack(self.status()), encoding=zenoh.Encoding(ENCODING))
         except Exception as exc:  # a status reply must never take the service down
             self.log.warning("status query failed: %s", exc)
 
@@ -241,9 +239,7 @@ class Service:
 # command-line plumbing ------------------------------------------------------------------
 def add_common_args(parser: argparse.ArgumentParser) -> None:
     """``--rig``, ``--log-level`` and the Zenoh flags."""
-    parser.add_argument(
-        "--rig", default=os.environ.get("GRASPQ_RIG", "default"), help="rig name (GRASPQ_RIG)"
-    )
+    parser.add_argument("--rig", default=os.environ.get("GRASPQ_RIG", "default"), help="rig name (GRASPQ_RIG)")
     parser.add_argument("--log-level", default=os.environ.get("GRASPQ_LOG_LEVEL", "INFO"))
     add_zenoh_args(parser)
 

@@ -146,18 +146,19 @@ class QualityPipeline:
         return self.params
 
     # queries ----------------------------------------------------------------------------------
-    def _reply(self, query: zenoh.Query, obj: Any, as_json: bool = False) -> None:
+    def _reply(self, query: zenoh.Query, name: str, obj: Any, as_json: bool = False) -> None:
+        key = self.svc.keys.of("quality", name)  # the concrete key, also when asked with a wildcard
         if as_json:
-            query.reply(query.key_expr, json.dumps(obj), encoding=zenoh.Encoding("application/json"))
+            query.reply(key, json.dumps(obj), encoding=zenoh.Encoding("application/json"))
         else:
-            query.reply(query.key_expr, pack(obj), encoding=zenoh.Encoding(ENCODING))
+            query.reply(key, pack(obj), encoding=zenoh.Encoding(ENCODING))
 
     def on_latest(self, query: zenoh.Query) -> None:
         latest = self.ring.latest()
         if latest is None:
             query.reply_err(f"no metrics yet: {self.waiting_for()}")
         else:
-            self._reply(query, latest)
+            self._reply(query, "latest", latest)
 
     def on_history(self, query: zenoh.Query) -> None:
         try:
@@ -165,7 +166,7 @@ class QualityPipeline:
         except ValueError as exc:
             query.reply_err(str(exc))
             return
-        self._reply(query, {"v": 1, "metrics": self.ring.history(n, since)})
+        self._reply(query, "history", {"v": 1, "metrics": self.ring.history(n, since)})
 
     def on_evaluate(self, query: zenoh.Query) -> None:
         from services.quality import evaluate
@@ -178,7 +179,7 @@ class QualityPipeline:
             query.reply_err(str(exc))
             return
         self.svc.counters.inc("evaluate_requests")
-        self._reply(query, result, as_json)
+        self._reply(query, "evaluate", result, as_json)
 
     def on_params_query(self, query: zenoh.Query) -> None:
         try:
@@ -188,7 +189,7 @@ class QualityPipeline:
         except ValueError as exc:
             query.reply_err(str(exc))
             return
-        self._reply(query, self.params.to_map())
+        self._reply(query, "params", self.params.to_map())
 
     # the worker -------------------------------------------------------------------------------
     def waiting_for(self) -> str:
@@ -237,9 +238,7 @@ class QualityPipeline:
             parts = []
             for name in stale:
                 last = newest.get(name)
-                parts.append(
-                    f"{name} stale ({t - last:.3f} s old)" if last is not None else f"{name} stale (none)"
-                )
+                parts.append(f"{name} stale ({t - last:.3f} s old)" if last is not None else f"{name} stale (none)")
             detail = ", ".join(parts)
             self.svc.set_state("stale", detail)
             self.svc.counters.inc("sets_skipped_stale")

@@ -1,0 +1,486 @@
+"""OptoForce DAQ driver: one reader thread per serial port, samples in newtons per finger.
+
+Ports are opened with ``serial.serial_for_url`` (device path, pty, ``socket://``), configured
+on open (ack checked), re-opened with backoff after an unplug.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import logging
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from types import TracebackType
+from typing import Any
+
+import serial
+
+from services.tactile import protocol as p
+
+log = logging.getLogger(__name__)
+
+FINGERS = ("index", "middle", "ring", "thumb")
+PLACEHOLDER_SCALE = (400.9, 400.9, 400.9)  # OMD-20-SE-40N "40 N @ 16037 counts"; not per axis
+BAUDRATE = 1_000_000
+READ_TIMEOUT = 0.05  # s; bounds how long a reader waits for bytes (and notices a stop)
+SATURATED = 32767
+
+DropHook = Callable[[str, str], None]  # (reason, detail), once per dropped frame or burst
+StateHook = Callable[[int, str, str], None]  # (port index, state, detail)
+
+
+class TactileError(Exception):
+    """Base of the tactile driver's errors."""
+
+
+class AckTimeout(TactileError, TimeoutError):
+    """The DAQ did not acknowledge a config packet in time."""
+
+
+class NotConnected(TactileError, ConnectionError):
+    """The port is not open (unplugged, or not yet up)."""
+
+
+@dataclass(frozen=True)
+class PortSpec:
+    """One DAQ: its URL and the finger of each channel (1-based channel -> finger)."""
+
+    url: str
+    channels: Mapping[int, str] = field(default_factory=lambda: dict(enumerate(FINGERS, 1)))
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One DAQ sample converted to newtons.
+
+    ``stamp`` is the estimated capture time (``time.time()`` clock): the receive time minus one
+    sample period per newer frame read in the same chunk.
+    """
+
+    stamp: float
+    port: int
+    counter: int
+    forces: dict[str, tuple[float, float, float]]
+    overload: dict[str, bool]
+    errors: dict[str, str]  # finger -> "" or the DAQ/sensor error name
+    counts: tuple[int, ...]
+    status: int
+    lost: int = 0  # frames missing just before this one (counter gap)
+
+
+class _PortReader:
+    """Owns one port: connect + configure with backoff, read, parse, convert, deliver."""
+
+    def __init__(self, driver: OptoForceDriver, index: int, spec: PortSpec) -> None:
+        self.driver = driver
+        self.index = index
+        self.spec = spec
+        self.serial_number = ""
+        self.channels = 0  # learnt from the first data frame (1 or 4)
+        self.state = "closed"
+        self.detail = ""
+        self.connects = 0
+        self.losses = 0
+        self._ser: serial.Serial | None = None
+        self._write_lock = threading.Lock()
+        self._acks = 0
+        self._ack_cond = threading.Condition()
+        self._parser = p.FrameParser()
+        self._counter = p.CounterTracker()
+        self._thread = threading.Thread(target=self._run, name=f"optoforce-{index}", daemon=True)
+        self._connected = threading.Event()
+
+    # ---------------------------------------------------------------- control
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def join(self, timeout: float) -> None:
+        if self._thread.is_alive():
+            self._thread.join(timeout)
+
+    @property
+    def connected(self) -> bool:
+        return self._connected.is_set()
+
+    def wait_connected(self, timeout: float) -> bool:
+        return self._connected.wait(timeout)
+
+    def send_config(self, config: p.Config, timeout: float) -> None:
+        """Write a config packet and wait for its ack (raises AckTimeout / NotConnected)."""
+        ser = self._ser
+        if ser is None or not self.connected:
+            raise NotConnected(f"{self.spec.url}: not connected")
+        with self._ack_cond:
+            before = self._acks
+        try:
+            with self._write_lock:
+                ser.write(p.encode_config(config))
+                ser.flush()
+        except (serial.SerialException, OSError) as exc:
+            raise NotConnected(f"{self.spec.url}: write failed: {exc}") from exc
+        deadline = time.monotonic() + timeout
+        with self._ack_cond:
+            while self._acks == before:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise AckTimeout(f"{self.spec.url}: no ack to the config packet in {timeout} s")
+                self._ack_cond.wait(left)
+
+    def _set_state(self, state: str, detail: str = "") -> None:
+        if (state, detail) == (self.state, self.detail):
+            return
+        self.state, self.detail = state, detail
+        self.driver._on_state(self.index, state, detail)
+
+    # ---------------------------------------------------------------- thread
+
+    def _run(self) -> None:
+        drv = self.driver
+        delay = drv.backoff[0]
+        while not drv._stop.is_set():
+            try:
+                self._ser = serial.serial_for_url(
+                    self.spec.url, baudrate=BAUDRATE, timeout=READ_TIMEOUT, write_timeout=1.0
+                )
+            except (serial.SerialException, OSError, ValueError) as exc:
+                self._set_state("waiting", f"cannot open {self.spec.url}: {exc}")
+                drv._stop.wait(delay)
+                delay = min(delay * 2, drv.backoff[1])
+                continue
+            try:
+                self._configure()
+                delay = drv.backoff[0]
+                self._read_loop()
+            except (serial.SerialException, OSError) as exc:
+                self.losses += 1
+                self._set_state("lost", f"{self.spec.url}: {exc}")
+            except AckTimeout as exc:
+                self._set_state("waiting", str(exc))
+                drv._stop.wait(delay)
+                delay = min(delay * 2, drv.backoff[1])
+            except Exception:  # a bug must not end the reader: log it, reopen the port
+                log.exception("port %d: reader failed, reopening %s", self.index, self.spec.url)
+                self._set_state("lost", "reader error")
+                drv._stop.wait(delay)
+                delay = min(delay * 2, drv.backoff[1])
+            finally:
+                self._connected.clear()
+                ser, self._ser = self._ser, None
+                with contextlib.suppress(Exception):
+                    if ser is not None:
+                        ser.close()
+        self._set_state("closed")
+
+    def _configure(self) -> None:
+        """Flush stale bytes, send the config until acked (frames before the ack are old)."""
+        drv = self.driver
+        ser = self._ser
+        assert ser is not None
+        with contextlib.suppress(serial.SerialException, OSError, AttributeError):
+            ser.reset_input_buffer()
+        self._parser = p.FrameParser()
+        self._counter.reset()
+        config = p.Config(drv.speed, drv.filter, drv.zero_on_open)
+        for _attempt in range(drv.ack_retries):
+            with self._write_lock:
+                ser.write(p.encode_config(config))
+                ser.flush()
+            deadline = time.monotonic() + drv.ack_timeout
+            while time.monotonic() < deadline and not drv._stop.is_set():
+                data = ser.read(ser.in_waiting or 1)
+                if any(isinstance(r, p.Ack) for r in self._parser.feed(data)):
+                    if drv.query_serial:
+                        self._query_serial(ser)
+                    self.connects += 1
+                    self._connected.set()
+                    self._set_state("connected", self.spec.url)
+                    return
+            if drv._stop.is_set():
+                return
+        raise AckTimeout(f"{self.spec.url}: no ack to the config packet after {drv.ack_retries} tries")
+
+    def _query_serial(self, ser: serial.Serial) -> None:
+        """Ask for the serial number (scales may be keyed by it); frames meanwhile are dropped."""
+        with self._write_lock:
+            ser.write(p.SERIAL_QUERY)
+        deadline = time.monotonic() + self.driver.serial_timeout
+        while time.monotonic() < deadline:
+            for record in self._parser.feed(ser.read(ser.in_waiting or 1)):
+                if isinstance(record, p.SerialNumber):
+                    self.serial_number = record.serial
+                    return
+        log.info("%s: no reply to the serial-number query", self.spec.url)
+
+    def _read_loop(self) -> None:
+        drv = self.driver
+        ser = self._ser
+        assert ser is not None
+        while not drv._stop.is_set():
+            data = ser.read(ser.in_waiting or 1)
+            if not data:
+                continue
+            now = time.time()
+            frames: list[p.DataFrame] = []
+            for record in self._parser.feed(data):
+                if isinstance(record, p.DataFrame):
+                    frames.append(record)
+                elif isinstance(record, p.Skipped):
+                    drv._drop(record.reason, f"port {self.index}: {record.nbytes} bytes skipped")
+                elif isinstance(record, p.Ack):
+                    with self._ack_cond:
+                        self._acks += 1
+                        self._ack_cond.notify_all()
+                elif isinstance(record, p.SerialNumber):
+                    self.serial_number = record.serial
+            if frames:
+                self._deliver(frames, now)
+
+    def _deliver(self, frames: list[p.DataFrame], now: float) -> None:
+        drv = self.driver
+        lost = [self._counter.update(f.counter) for f in frames]
+        for n in lost:
+            for _ in range(min(n, 1000)):
+                drv._drop("counter_gap", f"port {self.index}: {n} frame(s) missing")
+        keep = range(len(frames))
+        if len(frames) > drv.behind_frames:
+            # More than behind_frames samples waited in one read: we were behind the port.
+            for _ in range(len(frames) - 1):
+                drv._drop("behind", f"port {self.index}: {len(frames)} frames queued, skipping")
+            keep = range(len(frames) - 1, len(frames))
+        period = 1.0 / drv.speed if drv.speed else 0.0
+        for i in keep:
+            stamp = now - (len(frames) - 1 - i) * period
+            drv._put(self._convert(frames[i], stamp, lost[i]))
+
+    def _convert(self, frame: p.DataFrame, stamp: float, lost: int) -> Sample:
+        if not self.channels:
+            self.channels = frame.channels
+        flagged = p.status_channels(frame.status, frame.channels) if frame.status else set()
+        flags = p.status_flags(frame.status) if frame.status else {}
+        error = str(flags.get("daq_error") or flags.get("sensor_error") or "")
+        forces: dict[str, tuple[float, float, float]] = {}
+        overload: dict[str, bool] = {}
+        errors: dict[str, str] = {}
+        for channel, finger in self.spec.channels.items():
+            k = channel - 1
+            if k >= frame.channels:
+                continue
+            counts = frame.channel(k)[:3]
+            scale = self.driver.scale_for(finger, self.serial_number)
+            forces[finger] = (counts[0] / scale[0], counts[1] / scale[1], counts[2] / scale[2])
+            overload[finger] = bool(
+                (k in flagged and flags.get("overload")) or max(map(abs, counts)) >= SATURATED
+            )
+            errors[finger] = error if k in flagged else ""
+        return Sample(stamp, self.index, frame.counter, forces, overload, errors,
+                      frame.counts, frame.status, lost)  # fmt: skip
+
+
+class OptoForceDriver:
+    """All configured DAQs; a context manager yielding :class:`Sample` objects via :meth:`read`.
+
+    ``scales`` maps a finger name or a sensor serial to counts per newton (Fx, Fy, Fz); fingers
+    without an entry use the 400.9 placeholder (logged once). ``open_timeout``: on enter, wait
+    that long for every port to be up and raise :class:`AckTimeout` if one is not (None: do not
+    wait; readers keep retrying in the background either way).
+    """
+
+    def __init__(
+        self,
+        ports: Sequence[PortSpec | str],
+        *,
+        speed: int = 1000,
+        filter: float = 15,
+        zero_on_open: bool = True,
+        scales: Mapping[str, Sequence[float]] | None = None,
+        open_timeout: float | None = 5.0,
+        ack_timeout: float = 0.3,
+        ack_retries: int = 3,
+        backoff: tuple[float, float] = (0.1, 2.0),
+        behind_frames: int = 50,
+        queue_size: int = 4096,
+        query_serial: bool = True,
+        serial_timeout: float = 0.2,
+        on_drop: DropHook | None = None,
+        on_state: StateHook | None = None,
+    ) -> None:
+        if not ports:
+            raise ValueError("ports: at least one port is needed")
+        p.encode_config(p.Config(speed, filter))  # ProtocolError (ValueError) names a bad value
+        self.specs = [PortSpec(s) if isinstance(s, str) else s for s in ports]
+        self.speed = speed
+        self.filter = filter
+        self.zero_on_open = zero_on_open
+        self.scales = {k: _scale(k, v) for k, v in (scales or {}).items()}
+        self.open_timeout = open_timeout
+        self.ack_timeout = ack_timeout
+        self.ack_retries = ack_retries
+        self.backoff = backoff
+        self.behind_frames = behind_frames
+        self.query_serial = query_serial
+        self.serial_timeout = serial_timeout
+        self._on_drop = on_drop
+        self._on_state_hook = on_state
+        self.drops: collections.Counter[str] = collections.Counter()
+        self._last_log: dict[str, float] = {}
+        self._drop_lock = threading.Lock()
+        self._placeholder_warned: set[str] = set()
+        self._stop = threading.Event()
+        self._queue: collections.deque[Sample] = collections.deque()
+        self._queue_size = queue_size
+        self._cond = threading.Condition()
+        self._readers = [_PortReader(self, i, spec) for i, spec in enumerate(self.specs)]
+        self._started = False
+        self._closed = False
+
+    # ---------------------------------------------------------------- lifecycle
+
+    def open(self) -> OptoForceDriver:
+        """Start the readers (idempotent); see ``open_timeout``."""
+        if self._closed:
+            raise TactileError("driver is closed")
+        if not self._started:
+            self._started = True
+            for reader in self._readers:
+                reader.start()
+            if self.open_timeout is not None and not self.wait_connected(self.open_timeout):
+                down = [r.spec.url for r in self._readers if not r.connected]
+                self.close()
+                raise AckTimeout(f"ports not up after {self.open_timeout} s: {', '.join(down)}")
+        return self
+
+    def close(self) -> None:
+        """Stop the readers and close the ports (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        for reader in self._readers:
+            reader.join(timeout=2.0)
+        with self._cond:
+            self._cond.notify_all()
+
+    def __enter__(self) -> OptoForceDriver:
+        return self.open()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    # ---------------------------------------------------------------- data
+
+    def read(self, timeout: float = 0.1) -> Sample | None:
+        """The oldest undelivered sample, or None after ``timeout`` s."""
+        with self._cond:
+            if not self._queue:
+                self._cond.wait(timeout)
+            return self._queue.popleft() if self._queue else None
+
+    def read_all(self, timeout: float = 0.1) -> list[Sample]:
+        """Every undelivered sample (waits up to ``timeout`` s for the first)."""
+        with self._cond:
+            if not self._queue:
+                self._cond.wait(timeout)
+            out = list(self._queue)
+            self._queue.clear()
+            return out
+
+    def wait_connected(self, timeout: float) -> bool:
+        """True once every port is open and acknowledged its config."""
+        deadline = time.monotonic() + timeout
+        return all(r.wait_connected(max(0.0, deadline - time.monotonic())) for r in self._readers)
+
+    def connected(self, port: int) -> bool:
+        return self._readers[port].connected
+
+    # ---------------------------------------------------------------- commands
+
+    def zero(self, timeout: float = 1.0) -> None:
+        """Tare every connected DAQ: the full current config with zero = 255, ack checked."""
+        self._send_all(p.Config(self.speed, self.filter, True), timeout)
+
+    def unzero(self, timeout: float = 1.0) -> None:
+        """Remove the tare: the full current config with zero = 0."""
+        self._send_all(p.Config(self.speed, self.filter, False), timeout)
+
+    def _send_all(self, config: p.Config, timeout: float) -> None:
+        up = [r for r in self._readers if r.connected]
+        if not up:
+            raise NotConnected("no DAQ is connected")
+        for reader in up:
+            reader.send_config(config, timeout)
+
+    # ---------------------------------------------------------------- status
+
+    def status(self) -> list[dict[str, Any]]:
+        """Per port: url, state, serial, channels, connects, losses."""
+        return [
+            {
+                "url": r.spec.url,
+                "state": r.state,
+                "detail": r.detail,
+                "serial": r.serial_number,
+                "channels": r.channels,
+                "fingers": {str(k): v for k, v in r.spec.channels.items()},
+                "connects": r.connects,
+                "losses": r.losses,
+            }
+            for r in self._readers
+        ]
+
+    def scale_for(self, finger: str, serial_number: str = "") -> tuple[float, float, float]:
+        """Counts per newton of ``finger``: by finger name, then by sensor serial, else default."""
+        scale = self.scales.get(finger) or self.scales.get(serial_number)
+        if scale is None:
+            scale = self.scales.get("default", PLACEHOLDER_SCALE)
+            if not self._placeholder_warned:
+                log.warning(
+                    "no scale configured for %s (maybe others): using %s counts/N, a placeholder;"
+                    " configure the sensitivity report's values",
+                    finger,
+                    scale[0] if len(set(scale)) == 1 else scale,
+                )
+            self._placeholder_warned.add(finger)
+        return scale
+
+    # ---------------------------------------------------------------- internals
+
+    def _put(self, sample: Sample) -> None:
+        with self._cond:
+            if len(self._queue) >= self._queue_size:
+                self._queue.popleft()
+                self._drop("behind", "consumer not reading: oldest sample dropped")
+            self._queue.append(sample)
+            self._cond.notify()
+
+    def _drop(self, reason: str, detail: str) -> None:
+        with self._drop_lock:
+            self.drops[reason] += 1
+        if self._on_drop is not None:
+            self._on_drop(reason, detail)
+            return
+        now = time.monotonic()
+        if now - self._last_log.get(reason, -1e9) >= 1.0:  # once a second per reason
+            self._last_log[reason] = now
+            log.warning("dropped (%s, %d so far): %s", reason, self.drops[reason], detail)
+
+    def _on_state(self, index: int, state: str, detail: str) -> None:
+        level = logging.WARNING if state in ("lost", "waiting") else logging.INFO
+        log.log(level, "port %d %s%s", index, state, f": {detail}" if detail else "")
+        if self._on_state_hook is not None:
+            self._on_state_hook(index, state, detail)
+
+
+def _scale(key: str, value: Sequence[float] | float) -> tuple[float, float, float]:
+    values = [float(value)] * 3 if isinstance(value, int | float) else [float(v) for v in value]
+    if len(values) != 3 or not all(v > 0 for v in values):
+        raise ValueError(f"scale {key!r}: expected three positive counts-per-newton values")
+    return (values[0], values[1], values[2])
