@@ -26,9 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("key", help="key or selector, e.g. quality/latest or graspq/default/*/status")
     p.add_argument("--rig", default="default")
-    p.add_argument(
-        "--payload", help="JSON payload, or @FILE, sent with the query (e.g. a grasp for evaluate)"
-    )
+    p.add_argument("--payload", help="JSON payload, or @FILE, sent with the query (e.g. a grasp for evaluate)")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for replies (5)")
     p.add_argument("--indent", type=int, default=2)
     add_zenoh_args(p)

@@ -286,3 +286,15 @@ def parse_or_exit(
         return build(args)
     except ValueError as exc:
         parser.exit(2, f"{parser.prog}: error: {exc}\n")
+
+
+def exact_key(query: zenoh.Query, key: str) -> bool:
+    """True when ``query`` names ``key`` itself; a wildcard query gets an error reply instead.
+
+    For queries that act on a device (tare, boresight): ``graspq query 'graspq/rig/**'`` must
+    not zero the sensors as a side effect.
+    """
+    if str(query.key_expr) == key:
+        return True
+    query.reply_err(f"{key} acts on the device: query it by its exact key, not {query.key_expr}")
+    return False

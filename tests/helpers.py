@@ -50,7 +50,7 @@ class Proc:
     """A subprocess started with this interpreter, ended by PID (SIGTERM, then SIGKILL)."""
 
     def __init__(self, *args: str, env: dict[str, str] | None = None) -> None:
-        self._log = tempfile.TemporaryFile(mode="w+b")
+        self._log = tempfile.TemporaryFile(mode="w+b")  # noqa: SIM115 (closed in __exit__)
         full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         self.popen = subprocess.Popen(
             [sys.executable, *args],
@@ -138,7 +138,5 @@ def query_map(session: zenoh.Session, key: str, timeout: float = 5.0) -> list[di
 def service_status(endpoint: str, rig: str, service: str, timeout: float = 15.0) -> dict[str, Any]:
     """Wait until ``service`` answers its status query; return the reply."""
     with client(endpoint) as session:
-        replies = wait_for(
-            lambda: query_map(session, f"graspq/{rig}/{service}/status", timeout=1.0), timeout
-        )
+        replies = wait_for(lambda: query_map(session, f"graspq/{rig}/{service}/status", timeout=1.0), timeout)
         return dict(replies[0])

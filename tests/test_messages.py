@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import msgpack
@@ -13,9 +14,7 @@ from common.keys import Keys
 from common.messages import Forces, Joints, Message, MessageError, Metrics, Pose, pack
 
 JOINTS = Joints(1.5, 7, [0.01 * i for i in range(16)], [30.0] * 4, {"temperature_fault": False})
-FORCES = Forces(
-    2.0, 8, {"index": [0.1, 0.2, 3.0], "thumb": [-0.5, 0.0, 4.0]}, {"index": False, "thumb": True}
-)
+FORCES = Forces(2.0, 8, {"index": [0.1, 0.2, 3.0], "thumb": [-0.5, 0.0, 4.0]}, {"index": False, "thumb": True})
 POSE = Pose(3.0, 9, [0.1, -0.2, 0.3], [math.cos(0.3), 0.0, math.sin(0.3), 0.0], station=1)
 
 
@@ -124,10 +123,8 @@ def test_non_map_payloads() -> None:
 @given(st.binary(max_size=200))
 def test_garbage_bytes_raise_only_message_error(payload: bytes) -> None:
     for cls in (Joints, Forces, Pose, Metrics):
-        try:
+        with contextlib.suppress(MessageError):
             cls.decode(payload)
-        except MessageError:
-            pass
 
 
 @settings(max_examples=100, deadline=None)

@@ -137,9 +137,7 @@ frames_st = st.lists(
     st.tuples(
         st.integers(0, 0xFFFF),
         st.integers(0, 0xFFFF),
-        st.sampled_from([3, 12]).flatmap(
-            lambda n: st.lists(st.integers(-32768, 32767), min_size=n, max_size=n)
-        ),
+        st.sampled_from([3, 12]).flatmap(lambda n: st.lists(st.integers(-32768, 32767), min_size=n, max_size=n)),
     ),
     min_size=1,
     max_size=12,
@@ -156,9 +154,7 @@ def test_random_garbage_between_frames_loses_no_valid_frame(
     frames: list[tuple[int, int, list[int]]], garbage: list[bytes], chunk: int
 ) -> None:
     sent = [p.DataFrame(c, s, tuple(v), len(v) // 3, 3) for c, s, v in frames]
-    stream = b"".join(
-        g + p.encode_data(f.counter, f.status, f.counts) for g, f in zip(garbage, sent, strict=False)
-    )
+    stream = b"".join(g + p.encode_data(f.counter, f.status, f.counts) for g, f in zip(garbage, sent, strict=False))
     parser = p.FrameParser()
     records = [r for i in range(0, len(stream), chunk) for r in parser.feed(stream[i : i + chunk])]
     got = iter(data(records))

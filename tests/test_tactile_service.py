@@ -81,9 +81,7 @@ def test_sim_service_publishes_forces_and_tares_on_query(router: str) -> None:
         (["--sim", "--config", "/nonexistent.yaml"], "--config"),
     ],
 )
-def test_bad_flags_exit_2_naming_the_field(
-    flags: list[str], field: str, capsys: pytest.CaptureFixture[str]
-) -> None:
+def test_bad_flags_exit_2_naming_the_field(flags: list[str], field: str, capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exc:
         cli_main(flags)
     assert exc.value.code == 2
@@ -158,9 +156,7 @@ def test_in_process_single_channel_daqs_merge_into_one_message(router: str) -> N
             assert msg.fingers["index"] == msg.fingers["middle"] == [0.0, 0.0, 0.0]
             status = service_status(router, "t5b", "tactile")
             assert len(status["ports"]) == 4
-            assert [p["fingers"] for p in status["ports"]] == [
-                {"1": f} for f in ("index", "middle", "ring", "thumb")
-            ]
+            assert [p["fingers"] for p in status["ports"]] == [{"1": f} for f in ("index", "middle", "ring", "thumb")]
         finally:
             stop.set()
             runner.join(timeout=10)

@@ -33,9 +33,7 @@ def driver_for(*ports: PortSpec | str, **kw: object) -> OptoForceDriver:
     return OptoForceDriver(list(ports), **options)  # type: ignore[arg-type]
 
 
-def sample_where(
-    driver: OptoForceDriver, predicate: Callable[[Sample], bool], timeout: float = 3.0
-) -> Sample:
+def sample_where(driver: OptoForceDriver, predicate: Callable[[Sample], bool], timeout: float = 3.0) -> Sample:
     """The first sample satisfying ``predicate`` within ``timeout`` s (TimeoutError otherwise)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:

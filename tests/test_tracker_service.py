@@ -76,9 +76,7 @@ def test_sim_service_publishes_poses_at_the_device_rate(router: str) -> None:
         (["--config", "/nonexistent.yaml"], "--config"),
     ],
 )
-def test_bad_flags_are_one_sentence_and_exit_2(
-    argv: list[str], field: str, capsys: pytest.CaptureFixture[str]
-) -> None:
+def test_bad_flags_are_one_sentence_and_exit_2(argv: list[str], field: str, capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exc:
         cli_main(argv)
     assert exc.value.code == 2
@@ -113,16 +111,12 @@ def test_main_in_a_thread_stops_cleanly(router: str) -> None:
     from services.tracker.service import main
 
     stop = threading.Event()
-    config = TrackerConfig(
-        rig="thr", zenoh=ZenohOptions(connect=[router]), sim=True, format="ascii", stop=stop
-    )
+    config = TrackerConfig(rig="thr", zenoh=ZenohOptions(connect=[router]), sim=True, format="ascii", stop=stop)
     result: list[int] = []
     thread = threading.Thread(target=lambda: result.append(main(config)))
     got: list[bytes] = []
     with client(router) as session:
-        sub = session.declare_subscriber(
-            "graspq/thr/tracker/pose", lambda s: got.append(s.payload.to_bytes())
-        )
+        sub = session.declare_subscriber("graspq/thr/tracker/pose", lambda s: got.append(s.payload.to_bytes()))
         thread.start()
         try:
             wait_for(lambda: len(got) >= 10, timeout=20)

@@ -27,9 +27,7 @@ PRECISION = {
 COMBOS = [(f, o) for f in ("ascii", "binary") for o in ("quaternion", "euler")]
 
 
-def poses_until(
-    driver: FastrakDriver, cond: Callable[[TrackerPose], bool], timeout: float = 3.0
-) -> list[TrackerPose]:
+def poses_until(driver: FastrakDriver, cond: Callable[[TrackerPose], bool], timeout: float = 3.0) -> list[TrackerPose]:
     """Read until a pose satisfies ``cond`` (bounded in time); return everything read."""
     deadline = time.monotonic() + timeout
     got: list[TrackerPose] = []
@@ -37,9 +35,7 @@ def poses_until(
         got += driver.read(0.05)
         if got and cond(got[-1]):
             return got
-    raise AssertionError(
-        f"no matching pose in {timeout} s; last {got[-1:]}, counters {dict(driver.counters)}"
-    )
+    raise AssertionError(f"no matching pose in {timeout} s; last {got[-1:]}, counters {dict(driver.counters)}")
 
 
 def fresh(driver: FastrakDriver, n: int = 4) -> TrackerPose:
@@ -120,9 +116,7 @@ def test_partial_error_garbage_and_bit_error_records(sim: FastrakSimulator) -> N
         sim.inject_partial()
         sim.inject_error(-3, b"O1,3")
         sim.inject_bytes(b"\r\n0\x00\r\n2 junk\r\n")
-        poses_until(
-            drv, lambda p: drv.counters["device_errors"] >= 1 and drv.counters["dropped_garbage"] >= 1
-        )
+        poses_until(drv, lambda p: drv.counters["device_errors"] >= 1 and drv.counters["dropped_garbage"] >= 1)
         assert errors and errors[0].code == -3 and errors[0].echo == "O1,3"
         assert drv.last_error is errors[0]
         assert drv.counters["dropped_bad_record"] >= 1 and "bad_record" in drops

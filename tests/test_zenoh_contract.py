@@ -41,8 +41,7 @@ def test_two_clients_exchange_each_message_type(router: str) -> None:
         )
         routes = {Joints: keys.joints, Forces: keys.forces, Pose: keys.pose}
         publishers = {
-            cls: pub_session.declare_publisher(key, encoding=zenoh.Encoding(ENCODING))
-            for cls, key in routes.items()
+            cls: pub_session.declare_publisher(key, encoding=zenoh.Encoding(ENCODING)) for cls, key in routes.items()
         }
 
         def matched() -> bool:
@@ -103,3 +102,24 @@ def test_service_status_and_liveliness(router: str) -> None:
             return not list(session.liveliness().get("graspq/contract/@alive/*", timeout=1.0))
 
         assert wait_for(gone, timeout=10)
+
+
+def test_device_queries_refuse_wildcards(router: str) -> None:
+    from common.service import exact_key
+
+    calls: list[str] = []
+    key = "graspq/contract/tactile/zero"
+
+    def on_zero(query: zenoh.Query) -> None:
+        if exact_key(query, key):
+            calls.append(str(query.key_expr))
+            query.reply(key, b"ok")
+
+    with client(router) as server, client(router) as asker:
+        queryable = server.declare_queryable(key, on_zero)
+        wait_for(lambda: [r for r in asker.get(key, timeout=1.0) if r.ok is not None], timeout=10)
+        replies = list(asker.get("graspq/contract/**", timeout=2.0))
+        queryable.undeclare()
+    assert calls == [key]
+    assert replies and all(r.err is not None for r in replies)
+    assert "exact key" in replies[0].err.payload.to_string()

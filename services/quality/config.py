@@ -34,12 +34,7 @@ def load_yaml(path: str | None) -> dict[str, Any]:
 
 def _number(data: dict[str, Any], name: str, default: float, low: float, prefix: str = "") -> float:
     value = data.get(name, default)
-    if (
-        isinstance(value, bool)
-        or not isinstance(value, int | float)
-        or not math.isfinite(value)
-        or value < low
-    ):
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or value < low:
         raise ValueError(f"{prefix}{name}: expected a number >= {low}, got {value!r}")
     return float(value)
 
@@ -110,8 +105,6 @@ def build_config(data: dict[str, Any], common: dict[str, Any]) -> QualityConfig:
         smoothing_window=window,
         reference=(ref[0], ref[1], ref[2]),
         hand_pose_key=hand_receiver.get("key"),
-        palm_in_hand_receiver=transform_of(
-            hand_receiver.get("palm_in_receiver", {}), "hand_receiver.palm_in_receiver"
-        ),
+        palm_in_hand_receiver=transform_of(hand_receiver.get("palm_in_receiver", {}), "hand_receiver.palm_in_receiver"),
         max_request=int(_number(data, "max_request", 65536, 1)),
     )

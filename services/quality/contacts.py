@@ -19,9 +19,7 @@ from common.kinematics import HandModel, SensorMount, default_mounts
 from common.messages import FINGERS
 
 
-def pose_matrix(
-    position: Sequence[float] | np.ndarray, orientation_wxyz: Sequence[float] | np.ndarray
-) -> np.ndarray:
+def pose_matrix(position: Sequence[float] | np.ndarray, orientation_wxyz: Sequence[float] | np.ndarray) -> np.ndarray:
     """4x4 homogeneous transform from a position and a [w, x, y, z] quaternion."""
     out = np.eye(4)
     out[:3, :3] = Rotation.from_quat(np.asarray(orientation_wxyz), scalar_first=True).as_matrix()
@@ -65,9 +63,7 @@ class Contact:
     angle: float
 
 
-def object_from_palm(
-    model: ContactModel, pose: np.ndarray, palm_in_tracker: np.ndarray | None = None
-) -> np.ndarray:
+def object_from_palm(model: ContactModel, pose: np.ndarray, palm_in_tracker: np.ndarray | None = None) -> np.ndarray:
     """4x4 transform taking palm coordinates to object coordinates.
 
     pose: (7,) object receiver [x, y, z, qw, qx, qy, qz] in the tracker frame.

@@ -29,9 +29,7 @@ class QualityParams:
             raise ValueError('params: expected a map such as {"mu": 0.4}')
         unknown = set(changes) - {"mu", "edges", "rho", "measures"}
         if unknown:
-            raise ValueError(
-                f"params: unknown field {sorted(unknown)[0]!r} (known: mu, edges, rho, measures)"
-            )
+            raise ValueError(f"params: unknown field {sorted(unknown)[0]!r} (known: mu, edges, rho, measures)")
         mu = changes.get("mu", self.mu)
         edges = changes.get("edges", self.edges)
         rho = changes.get("rho", self.rho)

@@ -11,9 +11,7 @@ from services.quality.params import QualityParams
 NOT_CLOSURE = {"q_lrw": 0.0, "q_lrw_sum": 0.0, "force_closure": False}
 
 
-def grasp_of(
-    contacts: Sequence[Contact], params: QualityParams, reference: Sequence[float]
-) -> dict[str, Any]:
+def grasp_of(contacts: Sequence[Contact], params: QualityParams, reference: Sequence[float]) -> dict[str, Any]:
     """The ``evaluate`` input for these contacts (object frame)."""
     grasp: dict[str, Any] = {
         "mu": params.mu,
@@ -21,8 +19,7 @@ def grasp_of(
         "rho": params.rho,
         "reference": [float(x) for x in reference],
         "contacts": [
-            {"position": [float(x) for x in c.position], "force": [float(x) for x in c.force]}
-            for c in contacts
+            {"position": [float(x) for x in c.position], "force": [float(x) for x in c.force]} for c in contacts
         ],
     }
     if params.measures:

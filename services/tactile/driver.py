@@ -272,9 +272,7 @@ class _PortReader:
             counts = frame.channel(k)[:3]
             scale = self.driver.scale_for(finger, self.serial_number)
             forces[finger] = (counts[0] / scale[0], counts[1] / scale[1], counts[2] / scale[2])
-            overload[finger] = bool(
-                (k in flagged and flags.get("overload")) or max(map(abs, counts)) >= SATURATED
-            )
+            overload[finger] = bool((k in flagged and flags.get("overload")) or max(map(abs, counts)) >= SATURATED)
             errors[finger] = error if k in flagged else ""
         return Sample(stamp, self.index, frame.counter, forces, overload, errors,
                       frame.counts, frame.status, lost)  # fmt: skip

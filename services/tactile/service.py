@@ -14,7 +14,7 @@ from typing import Any
 import zenoh
 
 from common.messages import ENCODING, FINGERS, Forces, pack
-from common.service import Service, ServiceConfig
+from common.service import Service, ServiceConfig, exact_key
 from services.tactile import protocol as p
 from services.tactile.driver import OptoForceDriver, PortSpec, Sample, TactileError
 from services.tactile.simulator import OptoForceSimulator
@@ -180,6 +180,8 @@ def main(config: TactileConfig) -> int:
         pub = svc.publisher(svc.keys.forces, drop=True)
 
         def on_zero(query: zenoh.Query) -> None:
+            if not exact_key(query, svc.keys.of("tactile", "zero")):
+                return
             clear = "clear" in str(query.parameters)
             try:
                 driver.unzero(ZERO_TIMEOUT) if clear else driver.zero(ZERO_TIMEOUT)

@@ -512,9 +512,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--speed", type=int, default=1000, choices=sorted(p.SPEED_CODES))
     parser.add_argument("--socket", action="store_true", help="serve socket:// instead of a pty")
     parser.add_argument("--noise", type=float, default=0.0, help="force noise std (N)")
-    parser.add_argument(
-        "--force", action="append", default=[], metavar="FINGER=FX,FY,FZ", help="constant load (N)"
-    )
+    parser.add_argument("--force", action="append", default=[], metavar="FINGER=FX,FY,FZ", help="constant load (N)")
     args = parser.parse_args(argv)
     forces: dict[str, list[float]] = {}
     try:

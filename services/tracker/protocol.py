@@ -363,9 +363,7 @@ def encode_error(code: int, echo: bytes, position: int = 1, field_number: int = 
     )
 
 
-def encode_status(
-    station: int, flags: int, firmware: str = "4.03", ident: str = "GRASPQ FASTRAK SIM"
-) -> bytes:
+def encode_status(station: int, flags: int, firmware: str = "4.03", ident: str = "GRASPQ FASTRAK SIM") -> bytes:
     rec = f"2{station}S{flags:03X}    F31  {firmware:>6.6}{ident:<32.32}".encode("ascii") + CRLF
     assert len(rec) == STATUS_LENGTH
     return rec
@@ -411,8 +409,7 @@ def decode_record(raw: bytes, items: Sequence[int], *, binary: bool) -> DataReco
             n = lay.ascii_width * lay.values
             try:
                 vals = tuple(
-                    float(raw[pos + i * lay.ascii_width : pos + (i + 1) * lay.ascii_width])
-                    for i in range(lay.values)
+                    float(raw[pos + i * lay.ascii_width : pos + (i + 1) * lay.ascii_width]) for i in range(lay.values)
                 )
             except ValueError:
                 return None
@@ -562,9 +559,7 @@ def euler_to_quat(az: float, el: float, roll: float) -> np.ndarray:
 
 def quat_to_euler(q_wxyz: npt.ArrayLike) -> np.ndarray:
     """Unit quaternion [w, x, y, z] to Fastrak azimuth, elevation, roll in degrees, shape (3,)."""
-    return Rotation.from_quat(np.asarray(q_wxyz, dtype=float), scalar_first=True).as_euler(
-        "ZYX", degrees=True
-    )
+    return Rotation.from_quat(np.asarray(q_wxyz, dtype=float), scalar_first=True).as_euler("ZYX", degrees=True)
 
 
 def quat_to_cosines(q_wxyz: npt.ArrayLike) -> np.ndarray:

@@ -202,6 +202,9 @@ def main(config: TrackerConfig) -> int:
 def _boresight(query: zenoh.Query, driver: FastrakDriver, default: int, names: dict[str, int]) -> None:
     """``graspq/<rig>/tracker/boresight?station=<n|name>[;reset]``: boresight (or undo) a receiver."""
     enc = zenoh.Encoding(ENCODING)
+    if "*" in str(query.key_expr) or not str(query.key_expr).endswith("/tracker/boresight"):
+        query.reply_err(f"boresight acts on the device: query it by its exact key, not {query.key_expr}")
+        return
     try:
         arg = query.parameters.get("station")
         if arg is None or arg == "":

@@ -1,0 +1,86 @@
+"""Quality pipeline under the rig's rates: forces 1 kHz, joints 333 Hz, pose 120 Hz from another process.
+
+Prints the metrics rate, sample-to-publish latency (force stamp to receipt here) p50/p99, and the
+latency of the first and last second (a growing backlog shows as a rising latency).
+Targets (issue 7): metrics at 1 kHz, p50 <= 2 ms, p99 <= 10 ms.
+"""
+
+from __future__ import annotations
+
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from common.client import Client
+from tests.helpers import Proc, service_status, start_router
+
+DURATION = 10.0
+RIG = "bench"
+
+
+def main() -> int:
+    router, endpoint = start_router()
+    with router, tempfile.TemporaryDirectory() as tmp:
+        config = Path(tmp) / "quality.yaml"
+        config.write_text(yaml.safe_dump({"mu": 0.4, "max_rate": 1000, "contact": {"threshold": 0.2}}))
+        with Proc(
+            "-m",
+            "services.quality",
+            "--connect",
+            endpoint,
+            "--rig",
+            RIG,
+            "--config",
+            str(config),
+            "--log-level",
+            "WARNING",
+        ) as quality:
+            service_status(endpoint, RIG, "quality")
+            samples: list[tuple[float, float]] = []
+            lock = threading.Lock()
+
+            def on_metrics(m: dict) -> None:
+                with lock:
+                    samples.append((time.time(), m["stamp"]))
+
+            with Client(RIG, [endpoint]) as client:
+                client.subscribe(on_metrics)
+                with Proc(
+                    "bench/fake_streams.py", "--connect", endpoint, "--rig", RIG, "--duration", str(DURATION)
+                ) as fake:
+                    fake.popen.wait(DURATION + 30)
+                time.sleep(0.5)
+                status = client.status("quality")
+            quality.stop()
+    with lock:
+        data = np.array(samples)
+    if len(data) == 0:
+        print("pipeline: no metrics received")
+        return 1
+    latency = (data[:, 0] - data[:, 1]) * 1e3
+    t = data[:, 0] - data[0, 0]
+    span = t[-1] - t[0]
+    first, last = latency[t < 1.0], latency[t > span - 1.0]
+    print(f"pipeline: {len(data)} metrics in {span:.1f} s = {len(data) / span:.0f} Hz (forces sent at 1000 Hz)")
+    print(
+        f"pipeline: latency p50 {np.percentile(latency, 50):.2f} ms, p99 {np.percentile(latency, 99):.2f} ms "
+        f"(targets 2 / 10 ms); first second p50 {np.median(first):.2f} ms, last second p50 {np.median(last):.2f} ms"
+    )
+    counters = status["counters"]
+    print(
+        f"pipeline: forces received {counters.get('received_forces')}, "
+        f"coalesced {counters.get('coalesced_forces', 0)}, "
+        f"dropped {counters['dropped']}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,64 @@
+"""Publish synthetic joints (333 Hz), forces (1 kHz) and pose (120 Hz) for the pipeline benchmark.
+
+python bench/fake_streams.py --connect tcp/127.0.0.1:PORT --rig bench --duration 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from common.messages import ENCODING, Forces, Joints, Pose
+from common.session import ZenohOptions, open_session
+
+Q = list(np.deg2rad([-5, 26, 58, 51, 5, 27, 59, 51, 0, 0, 10, 10, 77, 10, 68, 11]))
+FORCES = {
+    "index": [0.3, -0.2, 2.0],
+    "middle": [-0.1, 0.25, 1.8],
+    "ring": [0.0, 0.0, 0.0],
+    "thumb": [0.2, 0.1, 2.6],
+}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("--connect", required=True)
+    p.add_argument("--rig", default="bench")
+    p.add_argument("--duration", type=float, default=10.0)
+    args = p.parse_args()
+    enc = zenoh.Encoding(ENCODING)
+    block = zenoh.CongestionControl.BLOCK
+    with open_session(ZenohOptions(connect=[args.connect])) as session:
+        pubs = {
+            k: session.declare_publisher(f"graspq/{args.rig}/{k}", encoding=enc, congestion_control=block)
+            for k in ("hand/joints", "tactile/forces", "tracker/pose")
+        }
+        time.sleep(0.5)
+        start = time.monotonic()
+        rng = np.random.default_rng(0)
+        tick = 0
+        while time.monotonic() - start < args.duration:
+            due = start + tick * 0.001
+            delay = due - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            now = time.time()
+            if tick % 3 == 0:
+                pubs["hand/joints"].put(Joints(now, tick, Q).encode())
+            if tick % 8 == 0:
+                pubs["tracker/pose"].put(Pose(now, tick, [0.36, -0.05, 0.24], [1.0, 0.0, 0.0, 0.0]).encode())
+            noisy = {f: list(np.asarray(v) + rng.normal(0, 0.02, 3)) for f, v in FORCES.items()}
+            pubs["tactile/forces"].put(Forces(time.time(), tick, noisy).encode())
+            tick += 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

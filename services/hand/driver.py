@@ -1,0 +1,488 @@
+"""Allegro Hand v4 driver over any python-can bus: start-up, complete position sets, watchdog, shutdown.
+
+Frame layouts live in :mod:`services.hand.protocol`; this module owns the bus. The documented
+start-up and shutdown are in shared/hardware/allegro.md section 7; the Config (0x68) frame that
+writes the hand's flash is never sent.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import time
+from dataclasses import dataclass, field
+from types import TracebackType
+from typing import Any
+
+import can
+import numpy as np
+
+from . import protocol as p
+
+log = logging.getLogger(__name__)
+
+#: frames read past a watchdog expiry (already queued) before the missing set counts as a fault
+_GRACE_FRAMES = 64
+
+
+class DriverError(Exception):
+    """Base of the hand driver errors."""
+
+
+class HandNotFound(DriverError, TimeoutError):
+    """No information reply from the hand at this device id."""
+
+
+class AnotherDriver(DriverError, RuntimeError):
+    """Frames sent from this host by another program: something else is driving the hand."""
+
+
+class UnsupportedHand(DriverError, ValueError):
+    """The hand on the bus is not a v4 (e.g. a v3, which uses another id scheme)."""
+
+
+class BusFault(DriverError, OSError):
+    """Error frames, bus-off or a failing interface."""
+
+
+@dataclass(frozen=True)
+class HandInfo:
+    """What the hand said about itself at start-up."""
+
+    hw_version: int
+    fw_version: int
+    left: bool
+    serial: str
+    palm_temperature: int
+    status: p.StatusBits
+
+    @property
+    def side(self) -> str:
+        return "left" if self.left else "right"
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "hw_version": f"0x{self.hw_version:04X}",
+            "fw_version": f"0x{self.fw_version:04X}",
+            "side": self.side,
+            "serial": self.serial,
+            "palm_temperature": self.palm_temperature,
+        }
+
+
+@dataclass(frozen=True)
+class JointSet:
+    """One complete set of the 4 finger position frames."""
+
+    stamp: float  # host time.time() when the set completed
+    seq: int
+    raw: np.ndarray  # (16,) int counts
+    position: np.ndarray  # (16,) rad
+    temperature: np.ndarray | None  # (16,) degC, latest known
+    palm_temperature: int | None
+    status: p.StatusBits | None  # latest known
+
+
+@dataclass
+class _Assembly:
+    mask: int = 0
+    first: float = 0.0  # timestamp of the first frame of the partial set
+    raw: np.ndarray = field(default_factory=lambda: np.zeros(16, dtype=np.int64))
+
+
+class AllegroDriver:
+    """Context manager driving one Allegro v4 hand at ``device_id`` on a python-can bus.
+
+    ``read_set(timeout)`` returns complete position sets (paced by the hand's clock) and runs
+    the watchdog; ``send_torques`` sends the 4 torque frames of one control step. On a fault
+    (no complete set for ``watchdog_periods`` periods, an error frame, bus-off, an interface
+    error) the driver zeroes the torques, turns the servo off, stops the stream, closes the bus
+    and reopens it with exponential backoff, leaving the servo off; ``faults`` counts these.
+    """
+
+    def __init__(
+        self,
+        interface: str = "socketcan",
+        channel: str = "can0",
+        bitrate: int = 1_000_000,
+        device_id: int = 0,
+        *,
+        period_ms: int = 3,
+        watchdog_periods: int = 5,
+        reply_timeout: float = 0.2,
+        poll_interval: float = 1.0,
+        backoff: tuple[float, float] = (0.2, 5.0),
+        bus_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        if not 0 <= device_id <= 3:
+            raise ValueError(f"device_id must be 0..3, got {device_id}")
+        if not 1 <= period_ms <= 255:
+            raise ValueError(f"period_ms must be 1..255, got {period_ms}")
+        self.interface, self.channel, self.bitrate = interface, channel, bitrate
+        self.device_id = device_id
+        self.period_ms = period_ms
+        self.watchdog_s = watchdog_periods * period_ms / 1000.0
+        # the 4 frames of one set come within ~0.5 ms (sheet section 5); older partial sets are stale
+        self._set_window = 0.85 * period_ms / 1000.0
+        self.reply_timeout = reply_timeout
+        self.poll_interval = poll_interval
+        self._backoff_min, self._backoff_max = backoff
+        self._backoff = self._backoff_min
+        self.bus_kwargs = dict(bus_kwargs or {})
+        self._bus: can.BusABC | None = None
+        self.state = "closed"
+        self.detail = ""
+        self.info: HandInfo | None = None
+        self.servo_on = False
+        self.faults = 0
+        self.counts: collections.Counter[str] = collections.Counter()
+        self._asm = _Assembly()
+        self._seq = 0
+        self._temps: np.ndarray | None = None
+        self._palm: int | None = None
+        self._status: p.StatusBits | None = None
+        self._last_set = 0.0
+        self._grace = 0
+        self._next_poll = 0.0
+        self._next_reopen = 0.0
+        self._logged: dict[str, float] = {}
+        self._closed = True
+
+    # ------------------------------------------------------------ lifecycle
+
+    def open(self, *, strict: bool = True) -> AllegroDriver:
+        """Open the bus and run the start-up.
+
+        With ``strict`` a failure raises a :class:`DriverError`; otherwise the driver stays
+        degraded and :meth:`read_set` keeps retrying with backoff (what a service wants).
+        """
+        self._closed = False
+        try:
+            self._open_bus()
+            self._startup()
+        except DriverError as exc:
+            self._safe_stop()
+            if strict:
+                self._closed = True
+                self.state = "closed"
+                raise
+            self.state, self.detail = "degraded", str(exc)
+            self._warn("open_failed", f"hand start-up failed: {exc}; retrying")
+            self._next_reopen = time.monotonic() + self._backoff
+            self._backoff = min(self._backoff * 2, self._backoff_max)
+        except BaseException:
+            self._safe_stop()
+            self._closed = True
+            self.state = "closed"
+            raise
+        return self
+
+    def close(self) -> None:
+        """Zero torques, servo off, zero periods, close the bus; idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._safe_stop()
+        self.state = "closed"
+
+    def __enter__(self) -> AllegroDriver:
+        return self.open() if self._closed else self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    @property
+    def is_open(self) -> bool:
+        return self._bus is not None
+
+    def _open_bus(self) -> None:
+        try:
+            self._bus = can.Bus(interface=self.interface, channel=self.channel, bitrate=self.bitrate, **self.bus_kwargs)
+        except (can.CanError, OSError, ValueError) as exc:
+            raise BusFault(f"cannot open {self.interface} {self.channel}: {exc}") from exc
+
+    def _send(self, msg: can.Message) -> None:
+        if self._bus is None:
+            raise BusFault("bus is closed")
+        try:
+            self._bus.send(msg, timeout=0.05)
+        except (can.CanError, OSError) as exc:
+            raise BusFault(f"send failed: {exc}") from exc
+
+    def _recv(self, timeout: float) -> can.Message | None:
+        if self._bus is None:
+            raise BusFault("bus is closed")
+        try:
+            return self._bus.recv(timeout=max(0.0, timeout))
+        except (can.CanError, OSError) as exc:
+            raise BusFault(f"receive failed: {exc}") from exc
+
+    def _safe_stop(self) -> None:
+        """The shutdown sequence, best effort: every step is tried even if one fails."""
+        bus, self.servo_on = self._bus, False
+        if bus is None:
+            return
+        d = self.device_id
+        for msg in [*p.torque_frames(np.zeros(16), d), p.servo(False, d), p.set_period(0, 0, 0, 0, d)]:
+            try:
+                bus.send(msg, timeout=0.05)
+            except (can.CanError, OSError) as exc:
+                self.counts["shutdown_send_failed"] += 1
+                log.debug("shutdown frame not sent: %s", exc)
+        self._bus = None
+        try:
+            bus.shutdown()
+        except (can.CanError, OSError) as exc:
+            log.debug("bus shutdown: %s", exc)
+
+    def _startup(self) -> None:
+        self.state = "starting"
+        d = self.device_id
+        self._send(p.set_period(0, 0, 0, 0, d))  # stop a stream left by a process that died
+        self._drain()
+        self._send(p.servo(False, d))
+        self.servo_on = False
+        info = self._ask(p.INFO, p.Info)
+        if not isinstance(info, p.Info):
+            if self.counts["v3"]:
+                raise UnsupportedHand("frames with Allegro v3 ids on the bus; only v4 is supported")
+            raise HandNotFound(f"no information reply from device {d} on {self.interface} {self.channel}")
+        if info.generation == 3:
+            raise UnsupportedHand(f"hand reports HW version 0x{info.hw_version:04X} (v3)")
+        if info.generation != 4:
+            log.warning("hand reports HW version 0x%04X, expected 0x04xx (v4)", info.hw_version)
+        ser = self._ask(p.SERIAL, p.Serial)
+        serial = ser.text if isinstance(ser, p.Serial) else ""
+        self.info = HandInfo(info.hw_version, info.fw_version, info.left, serial, info.palm_temperature, info.status)
+        self._palm, self._status = info.palm_temperature, info.status
+        log.info(
+            "Allegro hand: HW 0x%04X FW 0x%04X %s serial %r palm %d C",
+            info.hw_version, info.fw_version, self.info.side, serial, info.palm_temperature,
+        )  # fmt: skip
+        for f in range(4):
+            self._send(p.request(p.TEMPERATURE + f, d))
+        self._asm = _Assembly()
+        self._send(p.set_period(self.period_ms, 0, 0, 0, d))
+        now = time.monotonic()
+        self._last_set = now
+        self._grace = 0
+        self._next_poll = now + self.poll_interval
+        self.state, self.detail = "running", ""
+
+    def _drain(self, quiet: float = 0.005, limit: float = 0.5) -> None:
+        end = time.monotonic() + limit
+        while time.monotonic() < end:
+            msg = self._recv(quiet)
+            if msg is None:
+                return
+            if msg.is_error_frame:
+                raise BusFault("error frame on the bus during start-up")
+            if not msg.is_rx:
+                raise AnotherDriver("frames sent from this host by another program: another driver running")
+            self.counts["drained"] += 1
+            self._classify(msg)
+        log.warning("bus did not go quiet within %.1f s of stopping the stream", limit)
+
+    def _ask(self, msg_id: int, kind: type) -> p.Record | None:
+        """Send an RTR for ``msg_id`` and wait for the reply of type ``kind``."""
+        self._send(p.request(msg_id, self.device_id))
+        end = time.monotonic() + self.reply_timeout
+        while (left := end - time.monotonic()) > 0:
+            msg = self._recv(left)
+            if msg is None:
+                break
+            if msg.is_error_frame:
+                raise BusFault("error frame on the bus during start-up")
+            rec = self._classify(msg)
+            if isinstance(rec, kind):
+                return rec
+        return None
+
+    # ------------------------------------------------------------ decoding
+
+    def _warn(self, reason: str, text: str) -> None:
+        """Log once per burst (at most every 5 s per reason) with the running count."""
+        now = time.monotonic()
+        if now - self._logged.get(reason, -1e9) >= 5.0:
+            self._logged[reason] = now
+            log.warning("%s (%s: %d so far)", text, reason, self.counts[reason])
+
+    def _drop(self, reason: str, text: str) -> None:
+        self.counts[reason] += 1
+        self._warn(reason, text)
+
+    def _classify(self, msg: can.Message) -> p.Record | None:
+        """Decode one received frame, counting and dropping what is not for us."""
+        self.counts["received"] += 1
+        try:
+            rec = p.decode_message(msg)
+        except p.UnknownId as exc:
+            if p.looks_like_v3(msg.arbitration_id):
+                self._drop("v3", f"frame with a v3 id 0x{msg.arbitration_id:03X}")
+            else:
+                self._drop("unknown_id", str(exc))
+            return None
+        except p.Garbled as exc:
+            self._drop("garbled", str(exc))
+            return None
+        if msg.arbitration_id & 0x3 != self.device_id:
+            self.counts["other_device"] += 1
+            return None
+        if isinstance(rec, p.Request):
+            self.counts["remote"] += 1
+            return None
+        if isinstance(rec, p.HOST_RECORDS) or not msg.is_rx:
+            self._drop("foreign", f"host command 0x{msg.arbitration_id:03X} from another program")
+            return None
+        if isinstance(rec, p.Temperature):
+            if self._temps is None:
+                self._temps = np.full(16, np.nan)
+            self._temps[4 * rec.finger : 4 * rec.finger + 4] = rec.celsius
+        elif isinstance(rec, p.Info):
+            self._palm, self._status = rec.palm_temperature, rec.status
+        elif isinstance(rec, p.Status):
+            self._status = rec.status
+        return rec
+
+    def _assemble(self, rec: p.Position, stamp: float) -> JointSet | None:
+        bit = 1 << rec.finger
+        asm = self._asm
+        if asm.mask and (asm.mask & bit or abs(stamp - asm.first) > self._set_window):
+            # a finger repeated, or the partial set is from an earlier period: a frame was lost
+            self._drop("incomplete_set", "position set incomplete (frame lost)")
+            asm.mask = 0
+        if not asm.mask:
+            asm.first = stamp
+        asm.raw[4 * rec.finger : 4 * rec.finger + 4] = rec.raw
+        asm.mask |= bit
+        if asm.mask != 0x0F:
+            return None
+        asm.mask = 0
+        self._seq += 1
+        raw = asm.raw.copy()
+        self.counts["sets"] += 1
+        return JointSet(
+            stamp=time.time(),
+            seq=self._seq,
+            raw=raw,
+            position=raw * p.RAD_PER_COUNT,
+            temperature=None if self._temps is None else self._temps.copy(),
+            palm_temperature=self._palm,
+            status=self._status,
+        )
+
+    # ------------------------------------------------------------ running
+
+    def read_set(self, timeout: float) -> JointSet | None:
+        """The next complete position set, or None after ``timeout`` s. Never raises on bus
+        trouble: faults are handled here (degraded, zero torque, reopen with backoff)."""
+        if self._closed:
+            raise DriverError("driver is closed")
+        deadline = time.monotonic() + timeout
+        while True:
+            now = time.monotonic()
+            if self._bus is None:
+                if now >= self._next_reopen:
+                    self._reopen()
+                    continue
+                wait = min(deadline, self._next_reopen) - now
+                if wait > 0:
+                    time.sleep(wait)
+                if time.monotonic() >= deadline:
+                    return None
+                continue
+            try:
+                if now >= self._next_poll:
+                    self._next_poll = now + self.poll_interval
+                    self._send(p.request(p.INFO, self.device_id))
+                    for f in range(4):
+                        self._send(p.request(p.TEMPERATURE + f, self.device_id))
+                wd_left = self._last_set + self.watchdog_s - now
+                if wd_left <= 0:
+                    # frames already queued (this host was busy, not the hand) are not a fault,
+                    # but only so many of them: unrelated traffic must not hide a dead hand
+                    self._grace += 1
+                    msg = self._recv(0.0) if self._grace <= _GRACE_FRAMES else None
+                    if msg is None:
+                        self._fault("watchdog", f"no complete position set for {self.watchdog_s * 1000:.0f} ms")
+                        continue
+                else:
+                    left = deadline - now
+                    if left <= 0:
+                        return None
+                    msg = self._recv(min(left, wd_left))
+            except BusFault as exc:
+                self._fault("bus_error", str(exc))
+                continue
+            if msg is None:
+                continue
+            if msg.is_error_frame:
+                self._fault("error_frame", f"error frame 0x{msg.arbitration_id:X}")
+                continue
+            rec = self._classify(msg)
+            if isinstance(rec, p.Position):
+                js = self._assemble(rec, msg.timestamp or time.time())
+                if js is not None:
+                    self._last_set = time.monotonic()
+                    self._grace = 0
+                    self._backoff = self._backoff_min
+                    return js
+
+    def send_torques(self, counts: np.ndarray) -> np.ndarray | None:
+        """Clamp 16 torque set-points (counts) to the per-joint limits and send the 4 frames.
+
+        Returns the counts sent, or None when nothing was sent (bus down or servo off).
+        """
+        if self._bus is None or not self.servo_on:
+            return None
+        c = p.clamp_torques(counts)
+        try:
+            for msg in p.torque_frames(c, self.device_id):
+                self._send(msg)
+        except BusFault as exc:
+            self._fault("bus_error", str(exc))
+            return None
+        return c
+
+    def set_servo(self, on: bool) -> bool:
+        """Servo on (after zero torques) or off. Returns False if the bus is down."""
+        if self._bus is None:
+            self.servo_on = False
+            return not on
+        d = self.device_id
+        try:
+            if on:
+                for msg in p.torque_frames(np.zeros(16), d):
+                    self._send(msg)
+            self._send(p.servo(on, d))
+        except BusFault as exc:
+            self._fault("bus_error", str(exc))
+            return not on
+        self.servo_on = on
+        return True
+
+    def _fault(self, reason: str, text: str) -> None:
+        self.counts[reason] += 1
+        self.faults += 1
+        self.state, self.detail = "degraded", text
+        self._warn(reason, f"hand fault: {text}; torque zeroed, servo off, reopening")
+        self._safe_stop()
+        self._next_reopen = time.monotonic() + self._backoff
+        self._backoff = min(self._backoff * 2, self._backoff_max)
+
+    def _reopen(self) -> None:
+        self.counts["reopen"] += 1
+        try:
+            self._open_bus()
+            self._startup()
+        except (DriverError, can.CanError, OSError) as exc:
+            self.state, self.detail = "degraded", f"reopen failed: {exc}"
+            self._warn("reopen_failed", f"hand reopen failed: {exc}")
+            self.counts["reopen_failed"] += 1
+            self._safe_stop()
+            self._next_reopen = time.monotonic() + self._backoff
+            self._backoff = min(self._backoff * 2, self._backoff_max)
+            return
+        log.info("hand bus reopened")

@@ -1,0 +1,205 @@
+"""The operator: the paper's procedure over Zenoh, grasp by grasp (object, mu, target, settle, hold)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import zenoh
+from scipy.spatial.transform import Rotation
+
+from common.client import get
+from common.keys import Keys
+from common.messages import MessageError, Metrics, unpack_map
+from services.world.scenario import Grasp, Scenario
+
+log = logging.getLogger("graspq.operator")
+CASES = ("unit", "measured")
+VALUES = ("q_lrw", "q_lrw_sum")
+
+
+@dataclass
+class GraspRecord:
+    """What was measured over one grasp's hold window."""
+
+    grasp: Grasp
+    mu: float
+    metrics: list[dict[str, Any]] = field(default_factory=list)
+    truth: list[dict[str, Any]] = field(default_factory=list)
+    complete: bool = False
+
+
+class Collector:
+    """Subscribes to metrics and ground truth; keeps them while a window is open."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+        self._lock = threading.Lock()
+        self._record: GraspRecord | None = None
+        self.latest: dict[str, Any] | None = None
+        self.subs = [
+            session.declare_subscriber(keys.metrics, self._on_metrics),
+            session.declare_subscriber(keys.of("sim", "truth"), self._on_truth),
+        ]
+
+    def _on_metrics(self, sample: zenoh.Sample) -> None:
+        try:
+            metrics = Metrics.decode(sample.payload.to_bytes()).to_map()
+        except MessageError:
+            return
+        with self._lock:
+            self.latest = metrics
+            if self._record is not None:
+                self._record.metrics.append(metrics)
+
+    def _on_truth(self, sample: zenoh.Sample) -> None:
+        try:
+            truth = unpack_map(sample.payload.to_bytes())
+        except MessageError:
+            return
+        with self._lock:
+            if self._record is not None:
+                self._record.truth.append(truth)
+
+    def open(self, record: GraspRecord | None) -> None:
+        with self._lock:
+            self._record = record
+
+    def close(self) -> None:
+        self.open(None)
+        for sub in self.subs:
+            sub.undeclare()
+
+
+class Operator:
+    """Runs the grasps of a scenario against a running rig."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, scenario: Scenario, hold: float | None = None):
+        self.session = session
+        self.keys = keys
+        self.scenario = scenario
+        self.hold = scenario.hold if hold is None else hold
+        self.collector = Collector(session, keys)
+        self.records: list[GraspRecord] = []
+
+    def put_json(self, key: str, value: Any) -> None:
+        self.session.put(key, json.dumps(value), encoding=zenoh.Encoding("application/json"))
+
+    def _scene(self, grasp: Grasp | None) -> None:
+        key = self.keys.of("sim", "scene")
+        if grasp is None:
+            self.put_json(key, {"object": None})
+            return
+        pose = self.scenario.object_in_palm(grasp)
+        quat = Rotation.from_matrix(pose[:3, :3]).as_quat(scalar_first=True)
+        self.put_json(key, {"object": grasp.object, "position": list(pose[:3, 3]), "orientation": list(quat)})
+
+    def set_params(self, mu: float) -> dict[str, Any]:
+        changes = {"mu": mu, "edges": self.scenario.edges, "rho": self.scenario.rho}
+        replies = get(self.session, self.keys.of("quality", "params"), changes, timeout=5.0)
+        if not replies:
+            raise RuntimeError("quality/params: no reply (is the quality service up?)")
+        return dict(replies[0])
+
+    def open_hand(self, wait: Callable[[float], bool]) -> bool:
+        self.put_json(self.keys.of("hand", "target"), {"pose": self.scenario.open_pose})
+        return wait(self.scenario.open_time)
+
+    def run(
+        self,
+        wait: Callable[[float], bool],
+        on_grasp: Callable[[int, Grasp, str], None] | None = None,
+        grasps: list[Grasp] | None = None,
+    ) -> list[GraspRecord]:
+        """Run the grasps; ``wait(seconds)`` returns True to abort (Ctrl-C, stop)."""
+        todo = grasps if grasps is not None else self.scenario.grasps
+        self.put_json(self.keys.of("hand", "servo"), "on")
+        try:
+            if self.open_hand(wait):
+                return self.records
+            for i, grasp in enumerate(todo):
+                obj = self.scenario.objects[grasp.object]
+                record = GraspRecord(grasp, obj.mu)
+                self.records.append(record)
+                notify = on_grasp or (lambda *_: None)
+                notify(i, grasp, "placing")
+                self._scene(grasp)
+                self.set_params(obj.mu)
+                notify(i, grasp, "closing")
+                target = [float(x) for x in grasp.target]
+                self.put_json(self.keys.of("hand", "target"), target)
+                if wait(self.scenario.settle):
+                    return self.records
+                notify(i, grasp, "holding")
+                self.collector.open(record)
+                aborted = wait(self.hold)
+                self.collector.open(None)
+                if aborted:
+                    return self.records
+                record.complete = True
+                notify(i, grasp, "opening")
+                if self.open_hand(wait):
+                    return self.records
+                self._scene(None)
+            return self.records
+        finally:
+            self.collector.open(None)
+            self.put_json(self.keys.of("hand", "target"), {"pose": self.scenario.open_pose})
+            self.put_json(self.keys.of("hand", "servo"), "off")
+
+
+def summarise(
+    record: GraspRecord, evaluate: Callable[[dict[str, Any]], dict[str, Any]], edges: int, rho: float
+) -> dict[str, Any]:
+    """Mean and spread of both measures for both cases, for the pipeline and for the truth."""
+    out: dict[str, Any] = {
+        "grasp": record.grasp.name,
+        "object": record.grasp.object,
+        "mu": record.mu,
+        "samples": len(record.metrics),
+        "complete": record.complete,
+    }
+    truth_results: list[dict[str, Any] | None] = []
+    for truth in record.truth:
+        contacts = truth.get("contacts") or []
+        if not contacts:
+            truth_results.append(None)
+            continue
+        grasp = {
+            "mu": truth.get("mu") or record.mu,
+            "edges": edges,
+            "rho": rho,
+            "reference": [0.0, 0.0, 0.0],
+            "contacts": [{"position": c["position"], "force": c["force"]} for c in contacts],
+        }
+        truth_results.append(evaluate(grasp))
+    for case in CASES:
+        for value in VALUES:
+            measured = [m[case][value] for m in record.metrics if m.get(case)]
+            true = [t[case][value] for t in truth_results if t and t.get(case)]
+            out[f"{case}.{value}"] = _stats(measured)
+            out[f"truth.{case}.{value}"] = _stats(true)
+    closure = [bool(m["unit"]["force_closure"]) for m in record.metrics]
+    truth_closure = [bool(t["unit"]["force_closure"]) for t in truth_results if t]
+    out["force_closure"] = float(np.mean(closure)) if closure else None
+    out["truth.force_closure"] = float(np.mean(truth_closure)) if truth_closure else None
+    out["fingers_in_contact"] = sorted({c["finger"] for m in record.metrics for c in m.get("contacts", [])})
+    return out
+
+
+def _stats(values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {"mean": None, "std": None}
+    arr = np.asarray(values, dtype=np.float64)
+    return {"mean": float(arr.mean()), "std": float(arr.std())}
+
+
+def wait_for_stop(stop: threading.Event) -> Callable[[float], bool]:
+    def wait(seconds: float) -> bool:
+        return stop.wait(seconds)
+
+    return wait

@@ -1,0 +1,171 @@
+"""Start and stop the processes of a simulated rig: router, world, four services (by PID, in order)."""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import IO, Any
+
+import yaml
+
+from services.world.scenario import Scenario
+
+log = logging.getLogger("graspq.up")
+ROOT = Path(__file__).resolve().parents[2]
+SERVICES = ("world", "hand", "tactile", "tracker", "quality")
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """In the child: get SIGTERM if graspq up dies, so no service outlives it (Linux)."""
+    with contextlib.suppress(OSError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def port_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+        return True
+
+
+def pick_port(preferred: int) -> int:
+    if port_free(preferred):
+        return preferred
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def quality_settings(scenario: Scenario) -> dict[str, Any]:
+    """The quality service's config for this scenario's rig (the same static frames as the world)."""
+    from scipy.spatial.transform import Rotation
+
+    palm = scenario.palm_in_tracker
+    quat = Rotation.from_matrix(palm[:3, :3]).as_quat(scalar_first=True)
+    return {
+        "edges": scenario.edges,
+        "rho": scenario.rho,
+        "max_rate": 100,
+        "contact": {
+            "hand": scenario.hand,
+            "dome_radius": scenario.dome_radius,
+            "palm_in_tracker": {
+                "position": [float(x) for x in palm[:3, 3]],
+                "orientation": [float(x) for x in quat],
+            },
+        },
+    }
+
+
+class Rig:
+    """The processes of one simulated rig; a context manager that always ends them."""
+
+    def __init__(self, scenario_path: str | None, scenario: Scenario, rig: str, port: int, logs: Path) -> None:
+        self.scenario_path = scenario_path
+        self.scenario = scenario
+        self.rig = rig
+        self.port = pick_port(port)
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.logs = logs
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self._files: list[IO[bytes]] = []
+        self._tmp = tempfile.TemporaryDirectory(prefix="graspq-up-")
+
+    def _spawn(self, name: str, *args: str) -> subprocess.Popen[bytes]:
+        self.logs.mkdir(parents=True, exist_ok=True)
+        out = (self.logs / f"{name}.log").open("wb")
+        self._files.append(out)
+        proc = subprocess.Popen(
+            [sys.executable, *args],
+            cwd=ROOT,
+            stdin=subprocess.DEVNULL,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            start_new_session=True,  # Ctrl-C reaches graspq up only; it stops these in order
+            preexec_fn=_die_with_parent,
+        )
+        self.procs[name] = proc
+        log.info("started %s (pid %d)", name, proc.pid)
+        return proc
+
+    def _common(self) -> list[str]:
+        return ["--connect", self.endpoint, "--rig", self.rig]
+
+    def start(self, timeout: float = 30.0) -> dict[str, str]:
+        """Router, world (devices on ptys), then the four services; returns the device paths."""
+        self._spawn("router", "-m", "common.router", "--listen", self.endpoint)
+        ready = Path(self._tmp.name) / "devices.json"
+        scenario_args = ["--scenario", self.scenario_path] if self.scenario_path else []
+        self._spawn("world", "-m", "services.world", *self._common(), *scenario_args, "--ready-file", str(ready))
+        deadline = time.monotonic() + timeout
+        while not ready.exists():
+            self._check_alive()
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"the world simulator did not start within {timeout} s (see {self.logs})")
+            time.sleep(0.05)
+        devices = json.loads(ready.read_text())
+        settings = Path(self._tmp.name) / "quality.yaml"
+        settings.write_text(yaml.safe_dump(quality_settings(self.scenario)))
+        self._spawn(
+            "hand",
+            "-m",
+            "services.hand",
+            *self._common(),
+            "--interface",
+            "slcan",
+            "--channel",
+            devices["hand"],
+        )
+        self._spawn("tactile", "-m", "services.tactile", *self._common(), "--port", devices["tactile"])
+        self._spawn("tracker", "-m", "services.tracker", *self._common(), "--port", devices["tracker"])
+        self._spawn("quality", "-m", "services.quality", *self._common(), "--config", str(settings))
+        return dict(devices)
+
+    def _check_alive(self) -> None:
+        for name, proc in self.procs.items():
+            if proc.poll() is not None:
+                raise RuntimeError(f"{name} exited with code {proc.returncode} (see {self.logs / (name + '.log')})")
+
+    def check(self) -> None:
+        """Raise if any process has died."""
+        self._check_alive()
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """SIGTERM each process by PID, services before the world and the router; SIGKILL laggards."""
+        order = ["quality", "tracker", "tactile", "hand", "world", "router"]
+        for name in order:
+            proc = self.procs.get(name)
+            if proc is None or proc.poll() is not None:
+                continue
+            os.kill(proc.pid, signal.SIGTERM)
+            try:
+                proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                log.warning("%s did not stop in %.0f s; killing it", name, timeout)
+                os.kill(proc.pid, signal.SIGKILL)
+                proc.wait(5)
+        for handle in self._files:
+            handle.close()
+        self._files.clear()
+        self._tmp.cleanup()
+
+    def __enter__(self) -> Rig:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
