@@ -18,5 +18,5 @@ contact:
   # pose of the palm frame in the tracker (transmitter) frame, measured once per set-up
   palm_in_tracker: {position: [0.0, 0.0, 0.0], orientation: [1.0, 0.0, 0.0, 0.0]}
 # hand_receiver:     # optional second Fastrak receiver on the hand base
-#   key: graspq/default/tracker/pose/2
+#   key: graspq/default/tracker/hand     # graspq tracker --receiver hand=2
 #   palm_in_receiver: {position: [0, 0, 0], orientation: [1, 0, 0, 0]}

@@ -61,9 +61,12 @@ class Proc:
             stderr=self._log,
         )
         self.pid = self.popen.pid
+        self._final = ""
 
     def output(self) -> str:
-        """What the process wrote on stderr so far (its log)."""
+        """What the process wrote on stderr so far (its log); still readable after ``with``."""
+        if self._log.closed:
+            return self._final
         self._log.flush()
         self._log.seek(0)
         return self._log.read().decode(errors="replace")
@@ -103,6 +106,7 @@ class Proc:
         tb: TracebackType | None,
     ) -> None:
         self.stop()
+        self._final = self.output()
         self._log.close()
 
 

@@ -90,6 +90,7 @@ class _PortReader:
         self._ack_cond = threading.Condition()
         self._parser = p.FrameParser()
         self._counter = p.CounterTracker()
+        self._last_stamp = 0.0
         self._thread = threading.Thread(target=self._run, name=f"optoforce-{index}", daemon=True)
         self._connected = threading.Event()
 
@@ -253,7 +254,10 @@ class _PortReader:
             keep = range(len(frames) - 1, len(frames))
         period = 1.0 / drv.speed if drv.speed else 0.0
         for i in keep:
-            stamp = now - (len(frames) - 1 - i) * period
+            # Back-dated by the sample period from the read time, but never before the previous
+            # sample: a late read must not make stamps run backwards (consumers drop those).
+            stamp = max(now - (len(frames) - 1 - i) * period, self._last_stamp + 1e-6)
+            self._last_stamp = stamp
             drv._put(self._convert(frames[i], stamp, lost[i]))
 
     def _convert(self, frame: p.DataFrame, stamp: float, lost: int) -> Sample:

@@ -121,16 +121,10 @@ class Rig:
         devices = json.loads(ready.read_text())
         settings = Path(self._tmp.name) / "quality.yaml"
         settings.write_text(yaml.safe_dump(quality_settings(self.scenario)))
-        self._spawn(
-            "hand",
-            "-m",
-            "services.hand",
-            *self._common(),
-            "--interface",
-            "slcan",
-            "--channel",
-            devices["hand"],
-        )
+        # The simulated hand shares two cores with six other processes, so its frames jitter far
+        # more than a real hand's: a 150 ms watchdog still catches a dead bus at once.
+        hand = ["--interface", "slcan", "--channel", devices["hand"], "--watchdog-periods", "50"]
+        self._spawn("hand", "-m", "services.hand", *self._common(), *hand)
         self._spawn("tactile", "-m", "services.tactile", *self._common(), "--port", devices["tactile"])
         self._spawn("tracker", "-m", "services.tracker", *self._common(), "--port", devices["tracker"])
         self._spawn("quality", "-m", "services.quality", *self._common(), "--config", str(settings))

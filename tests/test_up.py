@@ -1,0 +1,85 @@
+"""End to end: `graspq up` on a short scenario, through every real part, against the world's truth."""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.helpers import Proc, free_port
+
+pytestmark = pytest.mark.timeout(180)
+
+
+def leftovers(rig: str) -> list[str]:
+    """Command lines of processes still running for this rig."""
+    out = subprocess.run(["pgrep", "-af", "--", f"--rig {rig}"], capture_output=True, text=True, check=False).stdout
+    return [line for line in out.splitlines() if "pgrep" not in line]
+
+
+def ptys() -> set[str]:
+    return set(glob.glob("/dev/pts/[0-9]*"))
+
+
+def test_short_run_agrees_with_ground_truth(tmp_path: Path) -> None:
+    rig = f"up{os.getpid()}"
+    before = ptys()
+    args = ["-m", "services.world.up", "--headless", "--grasps", "I,VIII", "--duration", "0.6"]
+    args += ["--rig", rig, "--port", str(free_port()), "--out", str(tmp_path)]
+    with Proc(*args) as up:
+        code = up.popen.wait(150)
+        stdout = up.popen.stdout.read().decode() if up.popen.stdout else ""
+    assert code == 0, stdout + up.output()
+    assert "Q_LRW" in stdout and (tmp_path / "results.md").is_file() and (tmp_path / "results.csv").is_file()
+    rows = {row["grasp"]: row for row in json.loads((tmp_path / "results.json").read_text())}
+    assert set(rows) == {"I", "VIII"}
+    for row in rows.values():
+        assert row["complete"] and row["samples"] >= 20
+        assert row["fingers_in_contact"] == ["index", "middle", "thumb"]
+        # force closure as the truth says, on (nearly) every synchronised set
+        assert row["truth.force_closure"] == 1.0
+        assert row["force_closure"] >= 0.9
+        for case in ("unit", "measured"):
+            for value in ("q_lrw", "q_lrw_sum"):
+                measured, truth = row[f"{case}.{value}"]["mean"], row[f"truth.{case}.{value}"]["mean"]
+                # the scenario's 0.02 N force noise and the dome contact model bound the agreement
+                assert measured == pytest.approx(truth, rel=0.15), (row["grasp"], case, value)
+    assert not leftovers(rig)
+    assert ptys() <= before
+
+
+def test_ctrl_c_stops_everything_and_prints_what_was_measured(tmp_path: Path) -> None:
+    rig = f"upc{os.getpid()}"
+    before = ptys()
+    args = ["-m", "services.world.up", "--headless", "--rig", rig, "--port", str(free_port()), "--out", str(tmp_path)]
+    with Proc(*args) as up:
+        deadline = time.monotonic() + 90
+        lines = []
+        while time.monotonic() < deadline:
+            line = up.readline(timeout=60)
+            lines.append(line)
+            if "): opening" in line:  # the first grasp was measured
+                break
+        assert leftovers(rig), "the rig should be running"
+        os.kill(up.pid, signal.SIGINT)
+        code = up.popen.wait(60)
+        rest = up.popen.stdout.read().decode() if up.popen.stdout else ""
+    assert code == 130, "\n".join(lines) + rest + up.output()
+    assert "interrupted" in rest and "Q_LRW" in rest
+    rows = json.loads((tmp_path / "results.json").read_text())
+    assert rows and rows[0]["grasp"] == "I" and rows[0]["complete"]
+    assert not leftovers(rig)
+    assert ptys() <= before
+
+
+def test_bad_flags_name_the_field() -> None:
+    for flags, field in ((["--grasps", "XI"], "--grasps"), (["--duration", "-1"], "--duration")):
+        with Proc("-m", "services.world.up", *flags) as up:
+            code = up.popen.wait(30)
+        assert code == 2 and field in up.output()
