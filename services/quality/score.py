@@ -5,6 +5,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
+
 from services.quality.contacts import Contact
 from services.quality.params import QualityParams
 
@@ -28,9 +30,26 @@ def grasp_of(contacts: Sequence[Contact], params: QualityParams, reference: Sequ
 
 
 def score(contacts: Sequence[Contact], params: QualityParams, reference: Sequence[float]) -> dict[str, Any]:
-    """``{"unit": {...}, "measured": {...}, ...}`` as ``evaluate`` returns; zeros with no contact."""
-    from services.quality import evaluate
+    """``{"unit": {...}, "measured": {...}, ...}`` as ``evaluate`` returns; zeros with no contact.
+
+    Without extra measures this calls the array API directly: the contacts come from the pipeline
+    and need none of ``evaluate``'s input checks.
+    """
+    from services.quality import evaluate, grasp_quality
 
     if not contacts:
         return {"unit": dict(NOT_CLOSURE), "measured": dict(NOT_CLOSURE)}
-    return evaluate(grasp_of(contacts, params, reference))
+    if params.measures:
+        return evaluate(grasp_of(contacts, params, reference))
+    forces = np.array([c.force for c in contacts])
+    result = grasp_quality(
+        np.array([c.position for c in contacts]),
+        forces,
+        params.mu,
+        params.edges,
+        params.rho,
+        np.asarray(reference, dtype=np.float64),
+        np.linalg.norm(forces, axis=1),
+    )
+    measured = result.measured.as_dict() if result.measured is not None else None
+    return {"unit": result.unit.as_dict(), "measured": measured}

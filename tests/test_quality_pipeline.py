@@ -1,0 +1,137 @@
+"""The quality pipeline's pieces without a network: synchronisation, contacts, configuration."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from common.sync import PoseBuffer, StreamBuffer
+from services.quality.__main__ import main as quality_main
+from services.quality.config import build_config
+from services.quality.contacts import ContactModel, contacts, invert, pose_matrix
+from services.quality.history import MetricsRing, parse_history_parameters
+from services.quality.params import QualityParams
+
+Q = np.deg2rad([-5, 26, 58, 51, 5, 27, 59, 51, 0, 0, 10, 10, 77, 10, 68, 11])
+
+
+def test_buffer_interpolates_holds_and_bounds_age() -> None:
+    buf = StreamBuffer("joints")
+    assert buf.add(1.0, 1, np.array([0.0])) == "ok"
+    assert buf.add(1.1, 2, np.array([1.0])) == "ok"
+    mid = buf.sample(1.025, max_age=0.1)
+    assert mid is not None and mid.interpolated and mid.value[0] == pytest.approx(0.25)
+    held = buf.sample(1.13, max_age=0.05)
+    assert held is not None and not held.interpolated and held.value[0] == 1.0
+    assert held.age == pytest.approx(0.03)
+    assert buf.sample(1.2, max_age=0.05) is None  # newest too old
+    assert buf.sample(0.9, max_age=1.0) is None  # before any data
+    assert buf.sample(1.05, max_age=0.04) is None  # bracketing samples too far apart
+
+
+def test_buffer_orders_late_samples_and_refuses_duplicates() -> None:
+    buf = StreamBuffer("pose", maxlen=3)
+    for stamp in (1.0, 1.2, 1.3):
+        buf.add(stamp, 0, np.array([stamp]))
+    assert buf.add(1.1, 0, np.array([1.1])) == "reordered"
+    assert buf.add(1.2, 0, np.array([9.0])) == "duplicate"
+    assert buf.add(0.5, 0, np.array([0.5])) == "too_old"
+    assert len(buf) == 3 and buf.newest_stamp() == 1.3
+    assert buf.sample(1.15, 1.0).value[0] == pytest.approx(1.15)  # type: ignore[union-attr]
+
+
+def test_pose_buffer_slerps() -> None:
+    buf = PoseBuffer("pose")
+    q1 = Rotation.from_euler("z", 90, degrees=True).as_quat(scalar_first=True)
+    buf.add(0.0, 0, np.array([0, 0, 0, 1, 0, 0, 0.0]))
+    buf.add(1.0, 1, np.concatenate([[2.0, 0, 0], q1]))
+    value = buf.sample(0.5, 1.0).value  # type: ignore[union-attr]
+    assert value[0] == pytest.approx(1.0)
+    angle = Rotation.from_quat(value[3:], scalar_first=True).as_euler("zyx", degrees=True)[0]
+    assert angle == pytest.approx(45.0)
+
+
+def test_contact_states_threshold_and_valid_region() -> None:
+    model = ContactModel(threshold=0.2, max_angle=np.deg2rad(60))
+    forces = {"index": [0.0, 0.0, 1.0], "middle": [0.1, 0.0, 0.05], "ring": [2.0, 0.0, 0.2]}
+    found, states = contacts(model, Q, forces, np.array([0, 0, 0, 1, 0, 0, 0.0]))
+    assert states == {"index": "contact", "middle": "no_contact", "ring": "outside_valid_region", "thumb": "no_data"}
+    assert [c.finger for c in found] == ["index"]
+    tip = model.hand.sensor_frames(Q)[0]
+    np.testing.assert_allclose(found[0].position, tip[:3, 3] + 0.012 * tip[:3, 2], atol=1e-12)
+
+
+def test_hand_receiver_gives_the_same_contacts_as_a_static_palm_pose() -> None:
+    palm = pose_matrix(
+        [0.3, -0.1, 0.2], Rotation.from_euler("xyz", [10, -20, 30], degrees=True).as_quat(scalar_first=True)
+    )
+    receiver_palm = pose_matrix([0.01, 0.02, -0.03], [1, 0, 0, 0])  # palm in the hand receiver
+    hand_receiver = palm @ invert(receiver_palm)  # where the tracker sees that receiver
+    pose = np.array([0.36, -0.05, 0.24, 0.9659258, 0.0, 0.258819, 0.0])
+    forces = {"index": [0.2, 0.1, 1.0], "thumb": [0.0, -0.3, 2.0]}
+    static, _ = contacts(ContactModel(palm_in_tracker=palm), Q, forces, pose)
+    tracked, _ = contacts(ContactModel(), Q, forces, pose, palm_in_tracker=hand_receiver @ receiver_palm)
+    for a, b in zip(static, tracked, strict=True):
+        np.testing.assert_allclose(a.position, b.position, atol=1e-12)
+        np.testing.assert_allclose(a.force, b.force, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("settings", "field"),
+    [
+        ({"mu": -0.1}, "mu"),
+        ({"edges": 2}, "edges"),
+        ({"smoothing": "kalman"}, "smoothing"),
+        ({"history": 0}, "history"),
+        ({"contact": {"hand": "middle"}}, "contact.hand"),
+        ({"contact": {"palm_in_tracker": {"orientation": [1, 1, 0, 0]}}}, "contact.palm_in_tracker.orientation"),
+        ({"contact": {"mounts": {"pinky": {}}}}, "mounts.pinky"),
+        ({"reference": [0, 0]}, "reference"),
+        ({"measures": ["volume", "beauty"]}, "measures"),
+    ],
+)
+def test_bad_settings_name_the_field(settings: dict, field: str) -> None:
+    with pytest.raises(ValueError) as err:
+        build_config(settings, {})
+    assert str(err.value).startswith(field)
+
+
+def test_cli_refuses_bad_flags_with_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        quality_main(["--mu", "-1"])
+    assert exc.value.code == 2
+    assert "mu: expected a finite number >= 0" in capsys.readouterr().err
+
+
+def test_params_update_and_history_parameters() -> None:
+    params = QualityParams().updated({"mu": 0.3, "measures": "volume,isotropy"})
+    assert params.mu == 0.3 and params.measures == ("volume", "isotropy") and params.edges == 6
+    with pytest.raises(ValueError, match=r"^params: unknown field 'friction'"):
+        params.updated({"friction": 1})
+    assert parse_history_parameters("n=5;since=12.5", cap=100) == (5, 12.5)
+    assert parse_history_parameters("n=500", cap=100) == (100, None)
+    for bad, field in (("n=0", "n"), ("since=x", "since"), ("foo=1", "foo")):
+        with pytest.raises(ValueError, match=f"^{field}:"):
+            parse_history_parameters(bad, cap=100)
+    ring = MetricsRing(3)
+    for k in range(5):
+        ring.add({"stamp": float(k), "seq": k})
+    assert [m["seq"] for m in ring.history(10)] == [2, 3, 4]
+    assert [m["seq"] for m in ring.history(10, since=2.5)] == [3, 4]
+
+
+def test_median_smoothing_rejects_a_spike() -> None:
+    from common.messages import Forces
+    from common.service import Service
+    from services.quality.service import QualityConfig, QualityPipeline
+
+    config = QualityConfig(smoothing="median", smoothing_window=5)
+    pipeline = QualityPipeline(Service("quality", config), config)
+    values = [1.0, 1.1, 9.0, 0.9, 1.0]  # one spike
+    for k, z in enumerate(values):
+        pipeline._recent.append(Forces(float(k), k, {"index": [0.0, 0.0, z]}))
+    newest = pipeline._recent[-1]
+    assert pipeline.smoothed(newest)["index"][2] == pytest.approx(1.0)
+    config.smoothing = "none"
+    assert pipeline.smoothed(newest)["index"][2] == 1.0
