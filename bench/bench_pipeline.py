@@ -12,6 +12,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import yaml
@@ -19,6 +20,7 @@ import yaml
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from common.client import Client
+from common.messages import Forces
 from tests.helpers import Proc, service_status, start_router
 
 DURATION = 10.0
@@ -50,8 +52,15 @@ def main() -> int:
                 with lock:
                     samples.append((time.time(), m["stamp"]))
 
+            raw: list[float] = []
+
+            def on_forces(sample: Any) -> None:
+                raw.append(time.time() - Forces.decode(sample.payload.to_bytes()).stamp)
+
             with Client(RIG, [endpoint]) as client:
                 client.subscribe(on_metrics)
+                # baseline in the same run: the force samples themselves, straight to this process
+                client._session.declare_subscriber(f"graspq/{RIG}/tactile/forces", on_forces)
                 with Proc(
                     "bench/fake_streams.py", "--connect", endpoint, "--rig", RIG, "--duration", str(DURATION)
                 ) as fake:
@@ -72,6 +81,12 @@ def main() -> int:
     print(
         f"pipeline: latency p50 {np.percentile(latency, 50):.2f} ms, p99 {np.percentile(latency, 99):.2f} ms "
         f"(targets 2 / 10 ms); first second p50 {np.median(first):.2f} ms, last second p50 {np.median(last):.2f} ms"
+    )
+    base = np.asarray(raw) * 1e3
+    print(
+        f"pipeline: baseline (forces straight to this process) p50 {np.percentile(base, 50):.2f} ms, "
+        f"p99 {np.percentile(base, 99):.2f} ms; pipeline / baseline at p50: "
+        f"{np.percentile(latency, 50) / np.percentile(base, 50):.1f}x"
     )
     counters = status["counters"]
     print(

@@ -51,6 +51,18 @@ class ContactModel:
     threshold: float = 0.2
     max_angle: float = np.deg2rad(75.0)
     palm_in_tracker: np.ndarray = field(default_factory=lambda: np.eye(4))
+    _cache: dict[bytes, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
+
+    def sensor_frames(self, q: np.ndarray) -> np.ndarray:
+        """(4, 4, 4) sensor frames in the palm; the last result is reused while the joints hold
+        (forces come at 1 kHz, joints at 333 Hz)."""
+        key = np.asarray(q, dtype=np.float64).tobytes()
+        frames = self._cache.get(key)
+        if frames is None:
+            frames = self.hand.sensor_frames(np.frombuffer(key), self.mounts)
+            self._cache.clear()
+            self._cache[key] = frames
+        return frames
 
 
 @dataclass(frozen=True)
@@ -85,7 +97,7 @@ def contacts(
     q: (16,) joint angles; forces: finger -> (3,) sensor-frame force; pose: (7,) object pose.
     States: ``contact``, ``no_contact`` (below threshold), ``outside_valid_region``, ``no_data``.
     """
-    sensors = model.hand.sensor_frames(np.asarray(q, dtype=np.float64), model.mounts)  # (4, 4, 4)
+    sensors = model.sensor_frames(q)  # (4, 4, 4)
     to_object = object_from_palm(model, pose, palm_in_tracker)
     found: list[Contact] = []
     states: dict[str, str] = {}
