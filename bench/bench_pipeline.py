@@ -50,7 +50,7 @@ def main() -> int:
 
             def on_metrics(m: dict) -> None:
                 with lock:
-                    samples.append((time.time(), m["stamp"]))
+                    samples.append((time.time(), m["stamp"], m["compute_time"]))
 
             raw: list[float] = []
 
@@ -87,6 +87,10 @@ def main() -> int:
         f"pipeline: baseline (forces straight to this process) p50 {np.percentile(base, 50):.2f} ms, "
         f"p99 {np.percentile(base, 99):.2f} ms; pipeline / baseline at p50: "
         f"{np.percentile(latency, 50) / np.percentile(base, 50):.1f}x"
+    )
+    print(
+        f"pipeline: compute per set (form set, contacts, both hulls, both cases) "
+        f"p50 {np.median(data[:, 2]) * 1e3:.2f} ms"
     )
     counters = status["counters"]
     print(

@@ -266,8 +266,13 @@ C = TypeVar("C", bound=ServiceConfig)
 def run(main: Callable[[C], int], config: C) -> int:
     """Run a service's ``main(config)`` as a process: logging, and an exit code for any failure."""
     setup_logging(config.log_level)
+    # The services' numpy work is on tiny arrays, where a multi-threaded BLAS only adds latency
+    # (the quality core runs about twice as fast on one thread on these 2-core machines).
+    from threadpoolctl import threadpool_limits
+
     try:
-        return main(config)
+        with threadpool_limits(limits=1, user_api="blas"):
+            return main(config)
     except KeyboardInterrupt:
         return 0
     except Exception:
