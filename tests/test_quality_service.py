@@ -217,3 +217,33 @@ def test_sigterm_ends_the_service_cleanly(router: str, quality: Proc) -> None:
     assert "quality stopped" in quality.output()
     with client(router) as session:
         assert wait_for(lambda: not list(session.liveliness().get(f"graspq/{RIG}/@alive/*", timeout=1.0)), 10)
+
+
+def test_example_and_watch_run_against_a_live_service(router: str, quality: Proc) -> None:
+    with client(router) as session:
+        fake = Fake(session)
+        with Client(RIG, [router]) as c:
+            got: list[dict] = []
+            c.subscribe(got.append)
+            wait_for(lambda: fake.send(time.time()) or got, timeout=20)
+        with Proc("examples/score_grasp.py", "--connect", router, "--rig", RIG) as example:
+            for _ in range(100):  # keep the streams alive while the example runs (bounded)
+                if example.popen.poll() is not None:
+                    break
+                fake.send(time.time())
+                time.sleep(0.05)
+            example.popen.wait(30)
+            text = example.popen.stdout.read().decode() if example.popen.stdout else ""
+        assert example.popen.returncode == 0, example.output()
+        assert "equator grasp mu=0.5: Q_LRW=0.6000000" in text  # validation.md's reference value
+        assert "live: Q_LRW=" in text
+        with Proc("-m", "common", "watch", "--rig", RIG, "--connect", router, "--duration", "1.5") as watch:
+            for _ in range(60):
+                if watch.popen.poll() is not None:
+                    break
+                fake.send(time.time())
+                time.sleep(0.05)
+            watch.popen.wait(30)
+            screen = watch.popen.stdout.read().decode() if watch.popen.stdout else ""
+        assert watch.popen.returncode == 0, watch.output()
+        assert "grasp quality" in screen and "index" in screen
