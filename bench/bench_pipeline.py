@@ -27,6 +27,14 @@ DURATION = 10.0
 RIG = "bench"
 
 
+def rss_mib(pid: int) -> float:
+    """Resident memory of a process (Linux /proc)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
 def main() -> int:
     router, endpoint = start_router()
     with router, tempfile.TemporaryDirectory() as tmp:
@@ -45,6 +53,7 @@ def main() -> int:
             "WARNING",
         ) as quality:
             service_status(endpoint, RIG, "quality")
+            rss_start = rss_mib(quality.pid)
             samples: list[tuple[float, float]] = []
             lock = threading.Lock()
 
@@ -67,6 +76,7 @@ def main() -> int:
                     fake.popen.wait(DURATION + 30)
                 time.sleep(0.5)
                 status = client.status("quality")
+            rss_end = rss_mib(quality.pid)
             quality.stop()
     with lock:
         data = np.array(samples)
@@ -92,6 +102,7 @@ def main() -> int:
         f"pipeline: compute per set (form set, contacts, both hulls, both cases) "
         f"p50 {np.median(data[:, 2]) * 1e3:.2f} ms"
     )
+    print(f"pipeline: quality service memory {rss_start:.0f} MiB at start, {rss_end:.0f} MiB after the run")
     counters = status["counters"]
     print(
         f"pipeline: forces received {counters.get('received_forces')}, "
