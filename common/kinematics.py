@@ -7,6 +7,7 @@ thumb 12-15, and return frames in ``palm_link`` (metres).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
@@ -202,22 +203,42 @@ class HandModel:
 
     # ------------------------------------------------------------ FK
 
+    @functools.cached_property
+    def _chain(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Constant parts of the FK: joint origins (4, 4, 4, 4), cross-product matrices of the unit
+        axes and their squares (4, 4, 3, 3), and the tip offsets (4, 4, 4)."""
+        origins = np.array([[joint.origin for joint in finger.joints] for finger in self.fingers])
+        axes = np.array([[joint.axis for joint in finger.joints] for finger in self.fingers], dtype=np.float64)
+        axes /= np.linalg.norm(axes, axis=-1, keepdims=True)
+        kx = np.zeros((4, 4, 3, 3))
+        kx[..., 0, 1], kx[..., 0, 2], kx[..., 1, 2] = -axes[..., 2], axes[..., 1], -axes[..., 0]
+        kx -= np.swapaxes(kx, -1, -2)
+        tips = np.array([finger.tip for finger in self.fingers])
+        return origins, kx, kx @ kx, tips
+
     def link_frames(self, q: np.ndarray) -> np.ndarray:
         """Joint-link frames ``link_{f}.{0..3}`` and the tip frame.
 
         q: (..., 16) -> (..., 4 fingers, 5 frames, 4, 4); frame 4 is the tip.
+        All 16 joint transforms are built at once (Rodrigues), then chained finger by finger.
         """
         q = np.asarray(q, dtype=np.float64)
         if q.shape[-1] != N_JOINTS:
             raise ValueError(f"q must have 16 joint angles in its last axis, got shape {q.shape}")
-        batch = q.shape[:-1]
-        out = np.empty((*batch, 4, 5, 4, 4))
-        for f, finger in enumerate(self.fingers):
-            t = np.broadcast_to(np.eye(4), (*batch, 4, 4))
-            for j, joint in enumerate(finger.joints):
-                t = t @ joint.origin @ axis_rotation(joint.axis, q[..., 4 * f + j])
-                out[..., f, j, :, :] = t
-            out[..., f, 4, :, :] = t @ finger.tip
+        origins, kx, kx2, tips = self._chain
+        angles = q.reshape(*q.shape[:-1], 4, 4)
+        s, c = np.sin(angles)[..., None, None], np.cos(angles)[..., None, None]
+        local = np.zeros((*angles.shape, 4, 4))
+        local[..., :3, :3] = origins[..., :3, :3] @ (np.eye(3) + s * kx + (1.0 - c) * kx2)
+        local[..., :3, 3] = origins[..., :3, 3]
+        local[..., 3, 3] = 1.0
+        out = np.empty((*angles.shape[:-1], 5, 4, 4))
+        t = local[..., 0, :, :]
+        out[..., 0, :, :] = t
+        for j in range(1, 4):
+            t = t @ local[..., j, :, :]
+            out[..., j, :, :] = t
+        out[..., 4, :, :] = t @ tips
         return out
 
     def distal_frames(self, q: np.ndarray) -> np.ndarray:
