@@ -183,7 +183,10 @@ def test_attitude_matrix_and_half_angle_quaternion_of_the_sheet(az: float, el: f
         ]
     )
     assert min(np.abs(q - half).max(), np.abs(q + half).max()) < 1e-9
-    assert proto.quat_to_euler(q) == pytest.approx([az, el, roll], abs=1e-6)
+    got = proto.quat_to_euler(q)
+    # azimuth and roll are angles: +180 and -180 are the same attitude
+    wrapped = [(g - want + 180.0) % 360.0 - 180.0 for g, want in zip(got, (az, el, roll), strict=True)]
+    assert wrapped == pytest.approx([0.0, 0.0, 0.0], abs=1e-6)
 
 
 coord = st.floats(-300, 300, allow_nan=False)

@@ -37,6 +37,8 @@ DAMPING = 0.05
 HARD_LOWER = LOWER - SAFETY_MARGIN
 HARD_UPPER = UPPER + SAFETY_MARGIN
 AMBIENT_C = 35.0
+#: longest joint integration step (s)
+PHYSICS_DT = 0.003
 HEAT_C_AT_FULL_SCALE = 40.0  # steady-state rise of a joint held at full torque
 THERMAL_TAU_S = 60.0
 THROTTLE_C = 70.0
@@ -306,13 +308,17 @@ class AllegroSimulator:
             self._reply(p.STATUS)
 
     def _run(self) -> None:
-        physics_dt = 0.003
+        """The hand's clock. While positions stream, the joints advance by exactly one stream
+        period per position set (in steps of at most PHYSICS_DT), so every set is one period of
+        simulated time; a host too busy to keep up slows simulated time down instead of sending
+        bursts of sets that the PD loop would see late. Without a position stream the joints
+        follow the wall clock."""
         now = time.monotonic()
         last_step = now
         due = [now, now, now, now]
         while not self._stop.is_set():
             periods = self.periods
-            next_event = last_step + physics_dt
+            next_event = last_step + PHYSICS_DT
             for k, ms in enumerate(periods):
                 if ms > 0:
                     next_event = min(next_event, due[k])
@@ -326,20 +332,28 @@ class AllegroSimulator:
             if msg is not None:
                 self._handle(msg)
             now = time.monotonic()
-            elapsed = now - last_step
-            if elapsed >= physics_dt:
-                n = min(10, int(np.ceil(elapsed / physics_dt)))
-                for _ in range(n):
-                    self.step(min(elapsed, 0.03) / n)
+            if periods[0] <= 0:
+                elapsed = now - last_step
+                if elapsed >= PHYSICS_DT:
+                    n = min(10, int(np.ceil(elapsed / PHYSICS_DT)))
+                    for _ in range(n):
+                        self.step(min(elapsed, 0.03) / n)
+                    last_step = now
+            else:
                 last_step = now
             for k, ms in enumerate(periods):
                 if ms <= 0:
                     due[k] = now
                     continue
                 if now >= due[k]:
+                    if k == 0:
+                        n = max(1, int(np.ceil(ms / 1000.0 / PHYSICS_DT)))
+                        for _ in range(n):
+                            self.step(ms / 1000.0 / n)
                     self._stream(k)
                     due[k] += ms / 1000.0
-                    if now - due[k] > 5 * ms / 1000.0:  # fell far behind: resync, do not burst
+                    # positions a whole tick late, or other reports far behind: resync, never burst
+                    if (k == 0 and due[k] < now) or now - due[k] > 5 * ms / 1000.0:
                         due[k] = now + ms / 1000.0
 
 

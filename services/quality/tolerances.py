@@ -15,8 +15,9 @@ FORCE_CLOSURE_REL = 1e-9
 #: exceeds ``RANK_REL * largest singular value``; otherwise the GWS is flat (QH6154 in Qhull).
 RANK_REL = 1e-9
 
-#: A candidate facet normal (a cross product of projected face directions) shorter than
-#: ``CANDIDATE_REL * |c1| * |c2|`` comes from linearly dependent faces and is dropped.
+#: A face direction whose part orthogonal to the directions already chosen is shorter than
+#: ``CANDIDATE_REL`` times its length is linearly dependent on them: that candidate is dropped (every
+#: facet also has a representation by independent face directions).
 CANDIDATE_REL = 1e-9
 
 #: A contact force shorter than ``ZERO_FORCE_REL * largest force`` (or exactly zero) is treated as
