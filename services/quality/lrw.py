@@ -162,10 +162,11 @@ def _minkowski_anchors(wrenches: Array) -> list[Array]:
 
 
 def _search(
-    options: list[_Faces], anchors: list[Array] | None, extra: Array, mode: int, points: Array, weights: Array
+    packed: tuple[Array, Array, np.ndarray, Array], extra: Array, mode: int, points: Array, weights: Array
 ) -> tuple[Array, Array]:
-    """Run the compiled search (search.py) over every face assignment; (minima (C,), normals (C, D))."""
-    dirs, funcs, counts, face_points = _pack(options, anchors)
+    """Run the compiled search (search.py) over every face assignment of the :func:`_pack`-ed
+    options; returns (minima (C,), normals (C, D))."""
+    dirs, funcs, counts, face_points = packed
     n, dim = dirs.shape[0], dirs.shape[-1]
     lev_c, lev_d, lev_n = _assignments(n, dim - 1)
     best = np.full(weights.shape[0], np.inf)
@@ -199,7 +200,8 @@ def minkowski_min_support(maps: Array, forces: Array, frames: Array, wrenches: A
     about 0 for a full-rank case that is not force closure.
     """
     options = list(_face_options(maps, forces, frames))
-    best, _ = _search(options, _minkowski_anchors(wrenches), np.zeros((0, 6)), search.MINKOWSKI, wrenches, weights)
+    packed = _pack(options, _minkowski_anchors(wrenches))
+    best, _ = _search(packed, np.zeros((0, 6)), search.MINKOWSKI, wrenches, weights)
     return best
 
 
@@ -240,15 +242,21 @@ def union_min_support(maps: Array, forces: Array, frames: Array, cases: list[Arr
     """
     extra = np.zeros((1, 7))
     extra[0, 6] = 1.0  # t >= 0: the facet lies on the far side of the origin
+    # the tests do not depend on the magnitudes: build the faces once at unit scale, then scale
+    # the lifted directions (s_i w_ij, -1) of each case
+    dirs, funcs, counts, face_points = _pack(_union_options(maps, forces, frames, np.ones(forces.shape[0])), None)
+    unit = np.einsum("idk,ijk->ijd", maps, forces)
     best = []
     for scales in cases:
-        act = scales > 0.0
-        if not act.any():
+        act = np.flatnonzero(scales > 0.0)
+        if act.size == 0:
             best.append(np.inf)
             continue
-        options = _union_options(maps[act], forces[act], frames[act], scales[act])
-        w = np.einsum("idk,ijk->ijd", maps[act], forces[act]) * scales[act, None, None]
-        value, _ = _search(options, None, extra, search.UNION, w.reshape(1, -1, 6), np.ones((1, 1)))
+        scaled = dirs[act]
+        scaled[..., :6] *= scales[act, None, None, None, None]
+        packed = (scaled, funcs[act], counts[act], face_points[act])
+        w = unit[act] * scales[act, None, None]
+        value, _ = _search(packed, extra, search.UNION, w.reshape(1, -1, 6), np.ones((1, 1)))
         best.append(float(value[0]))
     return best
 

@@ -287,6 +287,12 @@ def search(
                     mode, points, weights, valid_rel, cand_rel, slack, best, best_u, stats,
                 )  # fmt: skip
                 continue
+            if rest == 1 and lev_d[a, level + 1] == 2 and k1 == total - 2:
+                _last_face(
+                    basis, k1, fstack, f1, dirs, funcs, counts, lev_c[a, level + 1], u, vals,
+                    mode, points, weights, valid_rel, cand_rel, best, best_u, stats,
+                )  # fmt: skip
+                continue
             if rest == 1 and lev_d[a, level + 1] == 1:
                 _last_edge(
                     basis, k1, fstack, f1, bound[level + 1], use_bound, dirs, funcs, counts,
@@ -506,3 +512,48 @@ def _dot_rows(x: np.ndarray, i: int, y: np.ndarray, j: int) -> float:
     for t in range(x.shape[1]):
         c += x[i, t] * y[j, t]
     return c
+
+
+@_kernel
+def _last_face(
+    basis, k, fstack, f1, dirs, funcs, counts, c, u, vals,
+    mode, points, weights, valid_rel, cand_rel, best, best_u, stats,
+):  # fmt: skip
+    """The last level (a 2-D face of contact c) in the 3-D complement R of basis[:k]: the normal
+    is the cross product of the face's two projected directions."""
+    dim = basis.shape[1]
+    nf = funcs.shape[3]
+    for s in range(3):
+        _complete(basis, k + s)
+    d = np.zeros((2, 4))  # projected directions and their lengths before projection
+    for j in range(counts[c, 1]):
+        for r in range(2):
+            acc = 0.0
+            for t in range(dim):
+                acc += dirs[c, 1, j, r, t] ** 2
+            d[r, 3] = np.sqrt(acc)
+            for s in range(3):
+                acc = 0.0
+                for t in range(dim):
+                    acc += dirs[c, 1, j, r, t] * basis[k + s, t]
+                d[r, s] = acc
+        y0 = d[0, 1] * d[1, 2] - d[0, 2] * d[1, 1]
+        y1 = d[0, 2] * d[1, 0] - d[0, 0] * d[1, 2]
+        y2 = d[0, 0] * d[1, 1] - d[0, 1] * d[1, 0]
+        yn = np.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
+        if yn <= cand_rel * d[0, 3] * d[1, 3]:
+            continue  # the face's directions are dependent on those already chosen
+        for sign in (1.0, -1.0):
+            stats[4] += 1
+            for t in range(dim):
+                u[t] = sign * (y0 * basis[k, t] + y1 * basis[k + 1, t] + y2 * basis[k + 2, t]) / yn
+            ok = _passes(u, fstack, f1, valid_rel)
+            r = 0
+            while ok and r < nf:
+                g = 0.0
+                for t in range(dim):
+                    g += funcs[c, 1, j, r, t] * u[t]
+                ok = g >= -valid_rel
+                r += 1
+            if ok:
+                _offer(u, mode, points, weights, best, best_u, vals, stats)
