@@ -9,7 +9,9 @@ products instead of a determinant per candidate. Two prunings, both exact:
 
 * When D - 2 directions are chosen and the last contact adds one edge, u lies on a circle of the
   2-D complement; the tests chosen so far cut it to one arc, an empty arc drops every last edge at
-  once, and each last edge is then a single perpendicular tested against the arc.
+  once, and each last edge is then a single perpendicular tested against the arc. When the last
+  two levels are edges (or the last is a 2-face), everything is first projected into the 3-D
+  complement of the others, so each plane (or normal) costs a few flops.
 * Bound (Minkowski sum only): on that arc h(u) >= u.P, P the weighted sum of one point of each
   chosen face (h_i(u) >= u.p for every p in C_i, h_i >= 0). If min over the arc of u.P is not
   below the best value found so far, for every case, no last edge can improve it.
