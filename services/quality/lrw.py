@@ -163,20 +163,19 @@ def _minkowski_anchors(wrenches: Array) -> list[Array]:
 
 def _search(
     packed: tuple[Array, Array, np.ndarray, Array], extra: Array, mode: int, points: Array, weights: Array
-) -> tuple[Array, Array]:
+) -> Array:
     """Run the compiled search (search.py) over every face assignment of the :func:`_pack`-ed
-    options; returns (minima (C,), normals (C, D))."""
+    options; returns the minima (C,)."""
     dirs, funcs, counts, face_points = packed
     n, dim = dirs.shape[0], dirs.shape[-1]
     lev_c, lev_d, lev_n = _assignments(n, dim - 1)
     best = np.full(weights.shape[0], np.inf)
-    best_u = np.zeros((weights.shape[0], dim))
     search.search(
         dirs, funcs, counts, face_points, lev_c, lev_d, lev_n, np.ascontiguousarray(extra, dtype=np.float64),
         mode, np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(weights, dtype=np.float64),
-        VALID_REL, CANDIDATE_REL, search.SLACK, best, best_u, np.zeros(6, dtype=np.int64),
+        VALID_REL, CANDIDATE_REL, search.SLACK, best,
     )  # fmt: skip
-    return best, best_u
+    return best
 
 
 def minkowski_min_support(maps: Array, forces: Array, frames: Array, wrenches: Array, weights: Array) -> Array:
@@ -201,7 +200,7 @@ def minkowski_min_support(maps: Array, forces: Array, frames: Array, wrenches: A
     """
     options = list(_face_options(maps, forces, frames))
     packed = _pack(options, _minkowski_anchors(wrenches))
-    best, _ = _search(packed, np.zeros((0, 6)), search.MINKOWSKI, wrenches, weights)
+    best = _search(packed, np.zeros((0, 6)), search.MINKOWSKI, wrenches, weights)
     return best
 
 
@@ -256,7 +255,7 @@ def union_min_support(maps: Array, forces: Array, frames: Array, cases: list[Arr
         scaled[..., :6] *= scales[act, None, None, None, None]
         packed = (scaled, funcs[act], counts[act], face_points[act])
         w = unit[act] * scales[act, None, None]
-        value, _ = _search(packed, extra, search.UNION, w.reshape(1, -1, 6), np.ones((1, 1)))
+        value = _search(packed, extra, search.UNION, w.reshape(1, -1, 6), np.ones((1, 1)))
         best.append(float(value[0]))
     return best
 

@@ -101,6 +101,19 @@ def _passes(u: np.ndarray, funcs: np.ndarray, count: int, tol: float) -> bool:
 
 
 @_inline
+def _face_passes(u: np.ndarray, funcs: np.ndarray, c: int, dm1: int, j: int, tol: float) -> bool:
+    """u passes the tests of face option j of dimension dm1 + 1 of contact c (indexed in place,
+    no views in the hot loop)."""
+    for r in range(funcs.shape[3]):
+        g = 0.0
+        for t in range(u.shape[0]):
+            g += funcs[c, dm1, j, r, t] * u[t]
+        if g < -tol:
+            return False
+    return True
+
+
+@_inline
 def _value(u: np.ndarray, mode: int, points: np.ndarray, weights: np.ndarray, out: np.ndarray) -> bool:
     """Support value(s) of unit candidate u into out; False if u is unusable (union: no wrench part).
 
@@ -135,14 +148,10 @@ def _value(u: np.ndarray, mode: int, points: np.ndarray, weights: np.ndarray, ou
 
 
 @_inline
-def _offer(u, mode, points, weights, best, best_u, vals, stats) -> None:
-    stats[5] += 1
+def _offer(u, mode, points, weights, best, vals) -> None:
     if _value(u, mode, points, weights, vals):
         for c in range(best.shape[0]):
-            if vals[c] < best[c]:
-                best[c] = vals[c]
-                for t in range(u.shape[0]):
-                    best_u[c, t] = u[t]
+            best[c] = min(best[c], vals[c])
 
 
 @_inline
@@ -213,8 +222,6 @@ def search(
     cand_rel,
     slack,
     best,  # (C,) in/out: running minima
-    best_u,  # (C, D) in/out: their normals
-    stats,  # (6,) int64 in/out: nodes, planes, empty planes, bounded planes, leaves, offers
 ):
     """Minimum support value over the facet candidates of every assignment (see the module doc)."""
     dim = dirs.shape[4]
@@ -256,7 +263,6 @@ def search(
             if not ok:
                 continue
             k1 = k0 + d
-            stats[0] += 1
             f1 = fbase[level]
             for r in range(nf):
                 nonzero = False
@@ -279,27 +285,27 @@ def search(
                     for t in range(dim):
                         u[t] = sign * basis[k1, t]
                     if _passes(u, fstack, f1, valid_rel):
-                        _offer(u, mode, points, weights, best, best_u, vals, stats)
+                        _offer(u, mode, points, weights, best, vals)
                 continue
             rest = nlev - level - 1
             if rest == 2 and lev_d[a, level + 1] == 1 and lev_d[a, level + 2] == 1:
                 _two_edges(
                     basis, k1, fstack, f1, bound[level + 1], use_bound, dirs, funcs, counts, anchors,
                     lev_c[a, level + 1], lev_c[a, level + 2], u, vals,
-                    mode, points, weights, valid_rel, cand_rel, slack, best, best_u, stats,
+                    mode, points, weights, valid_rel, cand_rel, slack, best,
                 )  # fmt: skip
                 continue
             if rest == 1 and lev_d[a, level + 1] == 2 and k1 == total - 2:
                 _last_face(
                     basis, k1, fstack, f1, dirs, funcs, counts, lev_c[a, level + 1], u, vals,
-                    mode, points, weights, valid_rel, cand_rel, best, best_u, stats,
+                    mode, points, weights, valid_rel, cand_rel, best,
                 )  # fmt: skip
                 continue
             if rest == 1 and lev_d[a, level + 1] == 1:
                 _last_edge(
                     basis, k1, fstack, f1, bound[level + 1], use_bound, dirs, funcs, counts,
                     lev_c[a, level + 1], u, vals,
-                    mode, points, weights, valid_rel, cand_rel, slack, best, best_u, stats,
+                    mode, points, weights, valid_rel, cand_rel, slack, best,
                 )  # fmt: skip
                 continue
             kbase[level + 1] = k1
@@ -311,12 +317,10 @@ def search(
 @_kernel
 def _last_edge(
     basis, k1, fstack, f1, bound, use_bound, dirs, funcs, counts, c, u, vals,
-    mode, points, weights, valid_rel, cand_rel, slack, best, best_u, stats,
+    mode, points, weights, valid_rel, cand_rel, slack, best,
 ):  # fmt: skip
     """The last level (one edge of contact c) on the circle of the 2-D complement of basis[:k1]."""
     dim = basis.shape[1]
-    nf = funcs.shape[3]
-    stats[1] += 1
     _complete(basis, k1)
     _complete(basis, k1 + 1)
     arc = (_FULL, 0.0, 0.0, 0.0, 0.0)
@@ -327,7 +331,6 @@ def _last_edge(
             b += fstack[r, t] * basis[k1 + 1, t]
         arc = _clip(arc, a, b, slack)
         if arc[0] == _EMPTY:
-            stats[2] += 1
             return
     if use_bound:
         improvable = False
@@ -340,7 +343,6 @@ def _last_edge(
                 improvable = True
                 break
         if not improvable:
-            stats[3] += 1
             return
     for j in range(counts[c, 0]):
         y1 = y2 = en = 0.0
@@ -356,25 +358,16 @@ def _last_edge(
             s0, s1 = -sign * y2 / yn, sign * y1 / yn
             if not _on_arc(arc, s0, s1, slack):
                 continue
-            stats[4] += 1
             for t in range(dim):
                 u[t] = s0 * basis[k1, t] + s1 * basis[k1 + 1, t]
-            ok = _passes(u, fstack, f1, valid_rel)
-            r = 0
-            while ok and r < nf:
-                g = 0.0
-                for t in range(dim):
-                    g += funcs[c, 0, j, r, t] * u[t]
-                ok = g >= -valid_rel
-                r += 1
-            if ok:
-                _offer(u, mode, points, weights, best, best_u, vals, stats)
+            if _passes(u, fstack, f1, valid_rel) and _face_passes(u, funcs, c, 0, j, valid_rel):
+                _offer(u, mode, points, weights, best, vals)
 
 
 @_kernel
 def _two_edges(
     basis, k, fstack, f1, bound, use_bound, dirs, funcs, counts, anchors, c1, c2, u, vals,
-    mode, points, weights, valid_rel, cand_rel, slack, best, best_u, stats,
+    mode, points, weights, valid_rel, cand_rel, slack, best,
 ):  # fmt: skip
     """The last two levels (an edge of c1, then one of c2) in the 3-D complement R of basis[:k].
 
@@ -442,7 +435,6 @@ def _two_edges(
         xn = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
         if xn <= cand_rel * e1[j1, 3]:
             continue  # the first edge lies in the span already chosen
-        stats[1] += 1
         x0, x1, x2 = x0 / xn, x1 / xn, x2 / xn
         # (q, p): an orthonormal basis of the plane of R orthogonal to the first edge
         if abs(x0) <= abs(x1) and abs(x0) <= abs(x2):
@@ -464,7 +456,6 @@ def _two_edges(
             arc = _clip(arc, g0 * q0 + g1 * q1 + g2 * q2, g0 * p0 + g1 * p1 + g2 * p2, slack)
             r += 1
         if arc[0] == _EMPTY:
-            stats[2] += 1
             continue
         if use_bound:
             improvable = False
@@ -476,7 +467,6 @@ def _two_edges(
                     improvable = True
                     break
             if not improvable:
-                stats[3] += 1
                 continue
         for j2 in range(n2):
             y0, y1_, y2_ = e2[j2, 0], e2[j2, 1], e2[j2, 2]
@@ -488,7 +478,6 @@ def _two_edges(
                 s0, s1 = -sign * yb / yn, sign * ya / yn
                 if not _on_arc(arc, s0, s1, slack):
                     continue
-                stats[4] += 1
                 u0, u1, u2 = s0 * q0 + s1 * p0, s0 * q1 + s1 * p1, s0 * q2 + s1 * p2
                 ok = True
                 for r in range(f1):
@@ -505,7 +494,7 @@ def _two_edges(
                 if ok:
                     for t in range(dim):
                         u[t] = u0 * basis[k, t] + u1 * basis[k + 1, t] + u2 * basis[k + 2, t]
-                    _offer(u, mode, points, weights, best, best_u, vals, stats)
+                    _offer(u, mode, points, weights, best, vals)
 
 
 @_inline
@@ -519,12 +508,11 @@ def _dot_rows(x: np.ndarray, i: int, y: np.ndarray, j: int) -> float:
 @_kernel
 def _last_face(
     basis, k, fstack, f1, dirs, funcs, counts, c, u, vals,
-    mode, points, weights, valid_rel, cand_rel, best, best_u, stats,
+    mode, points, weights, valid_rel, cand_rel, best,
 ):  # fmt: skip
     """The last level (a 2-D face of contact c) in the 3-D complement R of basis[:k]: the normal
     is the cross product of the face's two projected directions."""
     dim = basis.shape[1]
-    nf = funcs.shape[3]
     for s in range(3):
         _complete(basis, k + s)
     d = np.zeros((2, 4))  # projected directions and their lengths before projection
@@ -546,16 +534,7 @@ def _last_face(
         if yn <= cand_rel * d[0, 3] * d[1, 3]:
             continue  # the face's directions are dependent on those already chosen
         for sign in (1.0, -1.0):
-            stats[4] += 1
             for t in range(dim):
                 u[t] = sign * (y0 * basis[k, t] + y1 * basis[k + 1, t] + y2 * basis[k + 2, t]) / yn
-            ok = _passes(u, fstack, f1, valid_rel)
-            r = 0
-            while ok and r < nf:
-                g = 0.0
-                for t in range(dim):
-                    g += funcs[c, 1, j, r, t] * u[t]
-                ok = g >= -valid_rel
-                r += 1
-            if ok:
-                _offer(u, mode, points, weights, best, best_u, vals, stats)
+            if _passes(u, fstack, f1, valid_rel) and _face_passes(u, funcs, c, 1, j, valid_rel):
+                _offer(u, mode, points, weights, best, vals)
