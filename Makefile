@@ -13,6 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
+	$(BIN)/python -m services.quality.warm_up
 	$(BIN)/graspq up $(ARGS)
 
 lint: $(STAMP)

@@ -7,7 +7,14 @@ from collections.abc import Iterator
 import pytest
 import zenoh
 
+from services.quality.warm_up import warm_up
 from tests.helpers import client, start_router
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compiled_core() -> None:
+    """Compile the quality core once, before any test starts a service that would compile it too."""
+    warm_up()
 
 
 @pytest.fixture

@@ -12,9 +12,9 @@ products instead of a determinant per candidate. Two prunings, both exact:
   once, and each last edge is then a single perpendicular tested against the arc. When the last
   two levels are edges (or the last is a 2-face), everything is first projected into the 3-D
   complement of the others, so each plane (or normal) costs a few flops.
-* Bound (Minkowski sum only): on that arc h(u) >= u.P, P the weighted sum of one point of each
-  chosen face (h_i(u) >= u.p for every p in C_i, h_i >= 0). If min over the arc of u.P is not
-  below the best value found so far, for every case, no last edge can improve it.
+* Before the last two edges, the tests chosen so far must leave some direction in that 3-D
+  complement: a non-empty cone there has a boundary point on one of its test planes, so the cone
+  is empty when every test plane's circle is cut away by the other tests (arcs as above).
 
 Everything else is the plain definition, so the minimum equals that of the full candidate set.
 """
@@ -22,7 +22,8 @@ Everything else is the plain definition, so the minimum equals that of the full 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from .jit import kernel
 
 MINKOWSKI = 0
 UNION = 1
@@ -32,19 +33,10 @@ UNION = 1
 _WEAK = 1e-3
 #: angular slack of the arc (rad), >= VALID_REL / _WEAK with a margin
 SLACK = 2e-4
-#: relative margin of the bound: a plane is skipped only when its bound is clearly not below the best
-_MARGIN = 1e-12
 _FULL, _ARC, _EMPTY = 0, 1, 2
 
-# Small helpers are inlined (no call overhead, no reference counting of array arguments); no
-# fastmath, so every result is IEEE arithmetic in the order written; the GIL is released, so the
-# quality service's Zenoh callbacks keep running while a grasp is scored. Compiled code is cached
-# next to this file (__pycache__) on first use.
-_kernel = njit(cache=True, error_model="numpy", nogil=True)
-_inline = njit(cache=True, error_model="numpy", inline="always", nogil=True)
 
-
-@_inline
+@kernel
 def _orthogonalise(basis: np.ndarray, k: int, rel: float) -> bool:
     """Orthogonalise basis[k] against basis[:k] (twice, for accuracy) and normalise it; False when
     it is (numerically) in their span."""
@@ -72,7 +64,7 @@ def _orthogonalise(basis: np.ndarray, k: int, rel: float) -> bool:
     return True
 
 
-@_inline
+@kernel
 def _complete(basis: np.ndarray, k: int) -> None:
     """basis[k] = a unit vector orthogonal to basis[:k] (from the best conditioned unit axis)."""
     dim = basis.shape[1]
@@ -89,7 +81,7 @@ def _complete(basis: np.ndarray, k: int) -> None:
     _orthogonalise(basis, k, 0.0)
 
 
-@_inline
+@kernel
 def _passes(u: np.ndarray, funcs: np.ndarray, count: int, tol: float) -> bool:
     for r in range(count):
         c = 0.0
@@ -100,7 +92,7 @@ def _passes(u: np.ndarray, funcs: np.ndarray, count: int, tol: float) -> bool:
     return True
 
 
-@_inline
+@kernel
 def _face_passes(u: np.ndarray, funcs: np.ndarray, c: int, dm1: int, j: int, tol: float) -> bool:
     """u passes the tests of face option j of dimension dm1 + 1 of contact c (indexed in place,
     no views in the hot loop)."""
@@ -113,28 +105,38 @@ def _face_passes(u: np.ndarray, funcs: np.ndarray, c: int, dm1: int, j: int, tol
     return True
 
 
-@_inline
-def _value(u: np.ndarray, mode: int, points: np.ndarray, weights: np.ndarray, out: np.ndarray) -> bool:
-    """Support value(s) of unit candidate u into out; False if u is unusable (union: no wrench part).
+@kernel
+def _offer(
+    u: np.ndarray, mode: int, points: np.ndarray, weights: np.ndarray, best: np.ndarray, vals: np.ndarray
+) -> None:
+    """Lower the running minima ``best`` to the support value(s) of unit candidate u.
 
-    Minkowski: points (n, m, 6) unit primitives, weights (C, n): out[c] = sum_i w_ci max(0, max_j u.p_ij).
-    Union: points (1, N, 6) scaled primitives, u = (u6, t): out[0] = max(0, max_j u6.p_j) / |u6|.
+    Minkowski: points (n, m, 6) unit primitives, weights (C, n): sum_i w_ci max(0, max_j u.p_ij).
+    Union: points (1, N, 6) scaled primitives, u = (u6, t): max(0, max_j u6.p_j) / |u6| (unusable
+    when u6 = 0). The terms only grow, so the sums stop as soon as no case can improve.
     """
     n, m = points.shape[0], points.shape[1]
     if mode == UNION:
-        norm = np.sqrt(np.sum(u[:6] * u[:6]))
+        norm = 0.0
+        for t in range(6):
+            norm += u[t] * u[t]
+        norm = np.sqrt(norm)
         if norm <= 1e-300:
-            return False
+            return
         top = 0.0
+        limit = best[0] * norm
         for j in range(m):
             c = 0.0
             for t in range(6):
                 c += u[t] * points[0, j, t]
             top = max(top, c)
-        out[0] = top / norm
-        return True
-    for c in range(weights.shape[0]):
-        out[c] = 0.0
+            if top >= limit:
+                return
+        best[0] = min(best[0], top / norm)
+        return
+    ncase = weights.shape[0]
+    for c in range(ncase):
+        vals[c] = 0.0
     for i in range(n):
         top = 0.0
         for j in range(m):
@@ -142,34 +144,17 @@ def _value(u: np.ndarray, mode: int, points: np.ndarray, weights: np.ndarray, ou
             for t in range(6):
                 c += u[t] * points[i, j, t]
             top = max(top, c)
-        for c in range(weights.shape[0]):
-            out[c] += weights[c, i] * top
-    return True
+        done = True
+        for c in range(ncase):
+            vals[c] += weights[c, i] * top
+            done &= vals[c] >= best[c]
+        if done:
+            return
+    for c in range(ncase):
+        best[c] = min(best[c], vals[c])
 
 
-@_inline
-def _offer(u, mode, points, weights, best, vals) -> None:
-    if _value(u, mode, points, weights, vals):
-        for c in range(best.shape[0]):
-            best[c] = min(best[c], vals[c])
-
-
-@_inline
-def _arc_lower_bound(arc: tuple[int, float, float, float, float], p1: float, p2: float) -> float:
-    """min of (p1, p2).z over unit z on the arc (see :func:`_clip`)."""
-    state, lo0, lo1, hi0, hi1 = arc
-    pn = np.sqrt(p1 * p1 + p2 * p2)
-    if state == _FULL:
-        return -pn
-    low = min(lo0 * p1 + lo1 * p2, hi0 * p1 + hi1 * p2)
-    if pn > 0.0:  # the minimiser -p/|p| inside the arc
-        z0, z1 = -p1 / pn, -p2 / pn
-        if lo0 * z1 - lo1 * z0 >= 0.0 and z0 * hi1 - z1 * hi0 >= 0.0:
-            low = -pn
-    return low
-
-
-@_inline
+@kernel
 def _clip(
     arc: tuple[int, float, float, float, float], a: float, b: float, slack: float
 ) -> tuple[int, float, float, float, float]:
@@ -197,7 +182,7 @@ def _clip(
     return _ARC, b / gn, -a / gn, hi0, hi1
 
 
-@_inline
+@kernel
 def _on_arc(arc: tuple[int, float, float, float, float], z0: float, z1: float, slack: float) -> bool:
     state, lo0, lo1, hi0, hi1 = arc
     if state == _FULL:
@@ -205,12 +190,49 @@ def _on_arc(arc: tuple[int, float, float, float, float], z0: float, z1: float, s
     return lo0 * z1 - lo1 * z0 >= -slack and z0 * hi1 - z1 * hi0 >= -slack
 
 
-@_kernel
+@kernel
+def _cone_empty(pre: np.ndarray, f1: int, slack: float) -> bool:
+    """No unit z in R^3 passes z.pre[r] >= 0 for r < f1 (with the arcs' slack): every test
+    plane's circle is cut away by the other tests. Tests shorter than ``_WEAK`` are left out."""
+    strong = False
+    for r in range(f1):
+        g0, g1, g2 = pre[r, 0], pre[r, 1], pre[r, 2]
+        gn = np.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+        if gn <= _WEAK:
+            continue
+        strong = True
+        q0, q1, q2, p0, p1, p2 = _plane(g0 / gn, g1 / gn, g2 / gn)
+        arc = (_FULL, 0.0, 0.0, 0.0, 0.0)
+        s = 0
+        while s < f1 and arc[0] != _EMPTY:
+            if s != r:
+                h0, h1, h2 = pre[s, 0], pre[s, 1], pre[s, 2]
+                arc = _clip(arc, h0 * q0 + h1 * q1 + h2 * q2, h0 * p0 + h1 * p1 + h2 * p2, slack)
+            s += 1
+        if arc[0] != _EMPTY:
+            return False
+    return strong
+
+
+@kernel
+def _plane(x0: float, x1: float, x2: float) -> tuple[float, float, float, float, float, float]:
+    """(q, p): an orthonormal basis of the plane of R^3 orthogonal to the unit vector x."""
+    if abs(x0) <= abs(x1) and abs(x0) <= abs(x2):
+        q0, q1, q2 = 1.0 - x0 * x0, -x0 * x1, -x0 * x2
+    elif abs(x1) <= abs(x2):
+        q0, q1, q2 = -x1 * x0, 1.0 - x1 * x1, -x1 * x2
+    else:
+        q0, q1, q2 = -x2 * x0, -x2 * x1, 1.0 - x2 * x2
+    qn = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+    q0, q1, q2 = q0 / qn, q1 / qn, q2 / qn
+    return q0, q1, q2, x1 * q2 - x2 * q1, x2 * q0 - x0 * q2, x0 * q1 - x1 * q0
+
+
+@kernel
 def search(
     dirs,  # (n, 3, K, 3, D) face directions by contact, dimension - 1, option
     funcs,  # (n, 3, K, F, D) face tests (unit rows, zero rows are padding)
     counts,  # (n, 3) options per contact and dimension
-    anchors,  # (n, 3, K, D) one point of each face (unit primitives), for the bound
     lev_c,  # (A, L) contacts of each assignment, by decreasing face dimension
     lev_d,  # (A, L) their face dimensions (0 after the last level)
     lev_n,  # (A,) levels of each assignment
@@ -224,7 +246,7 @@ def search(
     best,  # (C,) in/out: running minima
 ):
     """Minimum support value over the facet candidates of every assignment (see the module doc)."""
-    dim = dirs.shape[4]
+    n, _, width, _, dim = dirs.shape
     total = dim - 1
     nf = funcs.shape[3]
     n_assign, max_lev = lev_c.shape
@@ -232,13 +254,23 @@ def search(
     basis = np.zeros((dim + 1, dim))
     fstack = np.zeros((extra.shape[0] + max_lev * nf, dim))
     fstack[: extra.shape[0]] = extra
+    lengths = np.zeros((n, 3, width, 3))  # of every face direction, for the dependence tests
+    for c in range(n):
+        for d in range(3):
+            for j in range(counts[c, d]):
+                for r in range(3):
+                    acc = 0.0
+                    for t in range(dim):
+                        acc += dirs[c, d, j, r, t] ** 2
+                    lengths[c, d, j, r] = np.sqrt(acc)
+    pre = np.zeros((fstack.shape[0], 3))  # scratch of _two_edges: tests and edges projected
+    edges = np.zeros((width, 3))
+    plane = np.zeros((2, dim))
     kbase = np.zeros(max_lev + 1, np.int64)
     fbase = np.zeros(max_lev + 1, np.int64)
     idx = np.zeros(max_lev + 1, np.int64)
-    bound = np.zeros((max_lev + 1, ncase, dim))
     u = np.zeros(dim)
     vals = np.zeros(ncase)
-    use_bound = mode == MINKOWSKI
     for a in range(n_assign):
         nlev = lev_n[a]
         kbase[0] = 0
@@ -274,11 +306,6 @@ def search(
                     for t in range(dim):
                         fstack[f1, t] = funcs[c, d - 1, j, r, t]
                     f1 += 1
-            if use_bound:
-                for cc in range(ncase):
-                    w = weights[cc, c]
-                    for t in range(dim):
-                        bound[level + 1, cc, t] = bound[level, cc, t] + w * anchors[c, d - 1, j, t]
             if k1 == total:  # a leaf: u is the complement
                 _complete(basis, k1)
                 for sign in (1.0, -1.0):
@@ -290,21 +317,19 @@ def search(
             rest = nlev - level - 1
             if rest == 2 and lev_d[a, level + 1] == 1 and lev_d[a, level + 2] == 1:
                 _two_edges(
-                    basis, k1, fstack, f1, bound[level + 1], use_bound, dirs, funcs, counts, anchors,
-                    lev_c[a, level + 1], lev_c[a, level + 2], u, vals,
-                    mode, points, weights, valid_rel, cand_rel, slack, best,
+                    basis, k1, fstack, f1, dirs, funcs, counts, lengths, lev_c[a, level + 1], lev_c[a, level + 2],
+                    pre, edges, plane, u, vals, mode, points, weights, valid_rel, cand_rel, slack, best,
                 )  # fmt: skip
                 continue
             if rest == 1 and lev_d[a, level + 1] == 2 and k1 == total - 2:
                 _last_face(
-                    basis, k1, fstack, f1, dirs, funcs, counts, lev_c[a, level + 1], u, vals,
+                    basis, k1, fstack, f1, dirs, funcs, counts, lengths, lev_c[a, level + 1], u, vals,
                     mode, points, weights, valid_rel, cand_rel, best,
                 )  # fmt: skip
                 continue
             if rest == 1 and lev_d[a, level + 1] == 1:
                 _last_edge(
-                    basis, k1, fstack, f1, bound[level + 1], use_bound, dirs, funcs, counts,
-                    lev_c[a, level + 1], u, vals,
+                    basis, k1, fstack, f1, dirs, funcs, counts, lengths, lev_c[a, level + 1], u, vals,
                     mode, points, weights, valid_rel, cand_rel, slack, best,
                 )  # fmt: skip
                 continue
@@ -314,9 +339,9 @@ def search(
             level += 1
 
 
-@_kernel
+@kernel
 def _last_edge(
-    basis, k1, fstack, f1, bound, use_bound, dirs, funcs, counts, c, u, vals,
+    basis, k1, fstack, f1, dirs, funcs, counts, lengths, c, u, vals,
     mode, points, weights, valid_rel, cand_rel, slack, best,
 ):  # fmt: skip
     """The last level (one edge of contact c) on the circle of the 2-D complement of basis[:k1]."""
@@ -332,27 +357,14 @@ def _last_edge(
         arc = _clip(arc, a, b, slack)
         if arc[0] == _EMPTY:
             return
-    if use_bound:
-        improvable = False
-        for cc in range(best.shape[0]):
-            p1 = p2 = 0.0
-            for t in range(dim):
-                p1 += bound[cc, t] * basis[k1, t]
-                p2 += bound[cc, t] * basis[k1 + 1, t]
-            if _arc_lower_bound(arc, p1, p2) < best[cc] + _MARGIN * (abs(best[cc]) + abs(p1) + abs(p2)):
-                improvable = True
-                break
-        if not improvable:
-            return
     for j in range(counts[c, 0]):
-        y1 = y2 = en = 0.0
+        y1 = y2 = 0.0
         for t in range(dim):
             e = dirs[c, 0, j, 0, t]
             y1 += e * basis[k1, t]
             y2 += e * basis[k1 + 1, t]
-            en += e * e
         yn = np.sqrt(y1 * y1 + y2 * y2)
-        if yn <= cand_rel * np.sqrt(en):
+        if yn <= cand_rel * lengths[c, 0, j, 0]:
             continue  # the edge lies in the span already chosen
         for sign in (1.0, -1.0):
             s0, s1 = -sign * y2 / yn, sign * y1 / yn
@@ -364,92 +376,47 @@ def _last_edge(
                 _offer(u, mode, points, weights, best, vals)
 
 
-@_kernel
+@kernel
 def _two_edges(
-    basis, k, fstack, f1, bound, use_bound, dirs, funcs, counts, anchors, c1, c2, u, vals,
+    basis, k, fstack, f1, dirs, funcs, counts, lengths, c1, c2, pre, edges, plane, u, vals,
     mode, points, weights, valid_rel, cand_rel, slack, best,
 ):  # fmt: skip
     """The last two levels (an edge of c1, then one of c2) in the 3-D complement R of basis[:k].
 
-    Everything is projected into R once: each first edge then leaves a plane of R (its circle and
-    arc as in :func:`_last_edge`) and each second edge a perpendicular on it, a few flops each.
-    Tests on u = R^T u3 equal the projected tests on u3.
+    The tests so far are projected into R once (``pre``); an empty cone there ends the call.
+    Each first edge then leaves a plane of R (its circle and arc as in :func:`_last_edge`, cut by
+    ``pre`` first, then by the edge's own tests) and each second edge a perpendicular on it.
+    Tests on u = R^T u3 equal the projected tests on u3; the second edge's own tests are checked
+    on u itself, only for the few perpendiculars that reach them.
     """
     dim = basis.shape[1]
     nf = funcs.shape[3]
-    ncase = best.shape[0]
     for s in range(3):
         _complete(basis, k + s)
+    for r in range(f1):
+        for s in range(3):
+            pre[r, s] = _dot_rows(fstack, r, basis, k + s)
+    if _cone_empty(pre, f1, slack):
+        return
     n1, n2 = counts[c1, 0], counts[c2, 0]
-    # projections into R (rows basis[k + s]): tests so far, both edge sets, their tests, bounds
-    pre = np.zeros((f1, 3))
-    e1 = np.zeros((n1, 4))  # projected edge, then its length before projection
-    t1 = np.zeros((n1, nf, 3))
-    a1 = np.zeros((n1, 3))
-    e2 = np.zeros((n2, 4))
-    t2 = np.zeros((n2, nf, 3))
-    base3 = np.zeros((ncase, 3))
-    for s in range(3):
-        row = k + s
-        for r in range(f1):
-            pre[r, s] = _dot_rows(fstack, r, basis, row)
-        for j in range(n1):
-            acc = acc_a = 0.0
-            for t in range(dim):
-                acc += dirs[c1, 0, j, 0, t] * basis[row, t]
-                acc_a += anchors[c1, 0, j, t] * basis[row, t]
-            e1[j, s], a1[j, s] = acc, acc_a
-            for r in range(nf):
-                acc = 0.0
-                for t in range(dim):
-                    acc += funcs[c1, 0, j, r, t] * basis[row, t]
-                t1[j, r, s] = acc
-        for j in range(n2):
+    for j in range(n2):
+        for s in range(3):
             acc = 0.0
             for t in range(dim):
-                acc += dirs[c2, 0, j, 0, t] * basis[row, t]
-            e2[j, s] = acc
-            for r in range(nf):
-                acc = 0.0
-                for t in range(dim):
-                    acc += funcs[c2, 0, j, r, t] * basis[row, t]
-                t2[j, r, s] = acc
-        if use_bound:
-            for cc in range(ncase):
-                acc = 0.0
-                for t in range(dim):
-                    acc += bound[cc, t] * basis[row, t]
-                base3[cc, s] = acc
-    for j in range(n1):
-        acc = 0.0
-        for t in range(dim):
-            acc += dirs[c1, 0, j, 0, t] ** 2
-        e1[j, 3] = np.sqrt(acc)
-    for j in range(n2):
-        acc = 0.0
-        for t in range(dim):
-            acc += dirs[c2, 0, j, 0, t] ** 2
-        e2[j, 3] = np.sqrt(acc)
+                acc += dirs[c2, 0, j, 0, t] * basis[k + s, t]
+            edges[j, s] = acc
     for j1 in range(n1):
-        x0, x1, x2 = e1[j1, 0], e1[j1, 1], e1[j1, 2]
+        x0 = x1 = x2 = 0.0
+        for t in range(dim):
+            e = dirs[c1, 0, j1, 0, t]
+            x0 += e * basis[k, t]
+            x1 += e * basis[k + 1, t]
+            x2 += e * basis[k + 2, t]
         xn = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
-        if xn <= cand_rel * e1[j1, 3]:
+        if xn <= cand_rel * lengths[c1, 0, j1, 0]:
             continue  # the first edge lies in the span already chosen
-        x0, x1, x2 = x0 / xn, x1 / xn, x2 / xn
-        # (q, p): an orthonormal basis of the plane of R orthogonal to the first edge
-        if abs(x0) <= abs(x1) and abs(x0) <= abs(x2):
-            q0, q1, q2 = 1.0 - x0 * x0, -x0 * x1, -x0 * x2
-        elif abs(x1) <= abs(x2):
-            q0, q1, q2 = -x1 * x0, 1.0 - x1 * x1, -x1 * x2
-        else:
-            q0, q1, q2 = -x2 * x0, -x2 * x1, 1.0 - x2 * x2
-        qn = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
-        q0, q1, q2 = q0 / qn, q1 / qn, q2 / qn
-        p0, p1, p2 = x1 * q2 - x2 * q1, x2 * q0 - x0 * q2, x0 * q1 - x1 * q0
+        q0, q1, q2, p0, p1, p2 = _plane(x0 / xn, x1 / xn, x2 / xn)
         arc = (_FULL, 0.0, 0.0, 0.0, 0.0)
-        for r in range(nf):
-            g0, g1, g2 = t1[j1, r, 0], t1[j1, r, 1], t1[j1, r, 2]
-            arc = _clip(arc, g0 * q0 + g1 * q1 + g2 * q2, g0 * p0 + g1 * p1 + g2 * p2, slack)
         r = 0
         while r < f1 and arc[0] != _EMPTY:
             g0, g1, g2 = pre[r, 0], pre[r, 1], pre[r, 2]
@@ -457,22 +424,25 @@ def _two_edges(
             r += 1
         if arc[0] == _EMPTY:
             continue
-        if use_bound:
-            improvable = False
-            for cc in range(ncase):
-                w = weights[cc, c1]
-                b0, b1, b2 = base3[cc, 0] + w * a1[j1, 0], base3[cc, 1] + w * a1[j1, 1], base3[cc, 2] + w * a1[j1, 2]
-                m1, m2 = b0 * q0 + b1 * q1 + b2 * q2, b0 * p0 + b1 * p1 + b2 * p2
-                if _arc_lower_bound(arc, m1, m2) < best[cc] + _MARGIN * (abs(best[cc]) + abs(m1) + abs(m2)):
-                    improvable = True
-                    break
-            if not improvable:
-                continue
+        # the first edge's own tests, on the plane's basis in R^D
+        for t in range(dim):
+            plane[0, t] = q0 * basis[k, t] + q1 * basis[k + 1, t] + q2 * basis[k + 2, t]
+            plane[1, t] = p0 * basis[k, t] + p1 * basis[k + 1, t] + p2 * basis[k + 2, t]
+        r = 0
+        while r < nf and arc[0] != _EMPTY:
+            g0 = g1 = 0.0
+            for t in range(dim):
+                g0 += funcs[c1, 0, j1, r, t] * plane[0, t]
+                g1 += funcs[c1, 0, j1, r, t] * plane[1, t]
+            arc = _clip(arc, g0, g1, slack)
+            r += 1
+        if arc[0] == _EMPTY:
+            continue
         for j2 in range(n2):
-            y0, y1_, y2_ = e2[j2, 0], e2[j2, 1], e2[j2, 2]
-            ya, yb = y0 * q0 + y1_ * q1 + y2_ * q2, y0 * p0 + y1_ * p1 + y2_ * p2
+            y0, y1, y2 = edges[j2, 0], edges[j2, 1], edges[j2, 2]
+            ya, yb = y0 * q0 + y1 * q1 + y2 * q2, y0 * p0 + y1 * p1 + y2 * p2
             yn = np.sqrt(ya * ya + yb * yb)
-            if yn <= cand_rel * e2[j2, 3]:
+            if yn <= cand_rel * lengths[c2, 0, j2, 0]:
                 continue  # the second edge lies in the span already chosen
             for sign in (1.0, -1.0):
                 s0, s1 = -sign * yb / yn, sign * ya / yn
@@ -484,20 +454,15 @@ def _two_edges(
                     if pre[r, 0] * u0 + pre[r, 1] * u1 + pre[r, 2] * u2 < -valid_rel:
                         ok = False
                         break
-                r = 0
-                while ok and r < nf:
-                    ok = (
-                        t1[j1, r, 0] * u0 + t1[j1, r, 1] * u1 + t1[j1, r, 2] * u2 >= -valid_rel
-                        and t2[j2, r, 0] * u0 + t2[j2, r, 1] * u1 + t2[j2, r, 2] * u2 >= -valid_rel
-                    )
-                    r += 1
-                if ok:
-                    for t in range(dim):
-                        u[t] = u0 * basis[k, t] + u1 * basis[k + 1, t] + u2 * basis[k + 2, t]
+                if not ok:
+                    continue
+                for t in range(dim):
+                    u[t] = u0 * basis[k, t] + u1 * basis[k + 1, t] + u2 * basis[k + 2, t]
+                if _face_passes(u, funcs, c1, 0, j1, valid_rel) and _face_passes(u, funcs, c2, 0, j2, valid_rel):
                     _offer(u, mode, points, weights, best, vals)
 
 
-@_inline
+@kernel
 def _dot_rows(x: np.ndarray, i: int, y: np.ndarray, j: int) -> float:
     c = 0.0
     for t in range(x.shape[1]):
@@ -505,9 +470,9 @@ def _dot_rows(x: np.ndarray, i: int, y: np.ndarray, j: int) -> float:
     return c
 
 
-@_kernel
+@kernel
 def _last_face(
-    basis, k, fstack, f1, dirs, funcs, counts, c, u, vals,
+    basis, k, fstack, f1, dirs, funcs, counts, lengths, c, u, vals,
     mode, points, weights, valid_rel, cand_rel, best,
 ):  # fmt: skip
     """The last level (a 2-D face of contact c) in the 3-D complement R of basis[:k]: the normal
@@ -515,23 +480,19 @@ def _last_face(
     dim = basis.shape[1]
     for s in range(3):
         _complete(basis, k + s)
-    d = np.zeros((2, 4))  # projected directions and their lengths before projection
     for j in range(counts[c, 1]):
-        for r in range(2):
-            acc = 0.0
-            for t in range(dim):
-                acc += dirs[c, 1, j, r, t] ** 2
-            d[r, 3] = np.sqrt(acc)
-            for s in range(3):
-                acc = 0.0
-                for t in range(dim):
-                    acc += dirs[c, 1, j, r, t] * basis[k + s, t]
-                d[r, s] = acc
-        y0 = d[0, 1] * d[1, 2] - d[0, 2] * d[1, 1]
-        y1 = d[0, 2] * d[1, 0] - d[0, 0] * d[1, 2]
-        y2 = d[0, 0] * d[1, 1] - d[0, 1] * d[1, 0]
+        a0 = a1 = a2 = b0 = b1 = b2 = 0.0
+        for t in range(dim):
+            da, db = dirs[c, 1, j, 0, t], dirs[c, 1, j, 1, t]
+            a0 += da * basis[k, t]
+            a1 += da * basis[k + 1, t]
+            a2 += da * basis[k + 2, t]
+            b0 += db * basis[k, t]
+            b1 += db * basis[k + 1, t]
+            b2 += db * basis[k + 2, t]
+        y0, y1, y2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
         yn = np.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
-        if yn <= cand_rel * d[0, 3] * d[1, 3]:
+        if yn <= cand_rel * lengths[c, 1, j, 0] * lengths[c, 1, j, 1]:
             continue  # the face's directions are dependent on those already chosen
         for sign in (1.0, -1.0):
             for t in range(dim):

@@ -17,9 +17,9 @@ from common.service import Service, ServiceConfig
 from common.sync import PoseBuffer, StreamBuffer
 from services.quality.contacts import Contact, ContactModel, contacts
 from services.quality.history import MetricsRing, parse_history_parameters
-from services.quality.lrw import grasp_quality
 from services.quality.params import QualityParams
 from services.quality.score import score
+from services.quality.warm_up import warm_up
 
 STREAMS = ("joints", "forces", "pose")
 
@@ -322,13 +322,6 @@ def contact_map(contact: Contact) -> dict[str, Any]:
         "force": [float(x) for x in contact.force],
         "angle": contact.angle,
     }
-
-
-def warm_up() -> None:
-    """Score one small grasp so the compiled quality core (compiled on first use in a fresh
-    checkout, then cached) is ready before the service announces itself."""
-    positions = np.array([[0.05, 0.0, 0.0], [-0.025, 0.043, 0.0], [-0.025, -0.043, 0.0]])
-    grasp_quality(positions, -positions, 0.5, 6, magnitudes=np.ones(3))
 
 
 def main(config: QualityConfig) -> int:

@@ -1,0 +1,45 @@
+"""The numba settings shared by the compiled quality core (``wrenches``, ``faces``, ``search``, ``lrw``).
+
+No fastmath, so every result is IEEE arithmetic in the order written; the GIL is released, so the
+quality service's Zenoh callbacks keep running while a grasp is scored. Small helpers are plain
+kernels too: LLVM inlines them into their callers, and numba's own inlining (``inline="always"``)
+measured no faster while it made the first compile half as long again.
+
+Compiled code is cached on first use, in a directory named after a hash of this package's sources
+and the numba version. numba checks only a function's own file, while a compiled caller also
+holds the code of what it calls and the constants it read (``tolerances.py``): a change to any
+file here must recompile everything, never run stale code.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+from pathlib import Path
+
+import numba
+from numba import njit
+
+_HERE = Path(__file__).resolve().parent
+
+
+def _cache_dir() -> Path:
+    digest = hashlib.sha256(numba.__version__.encode())
+    for path in sorted(_HERE.glob("*.py")):
+        digest.update(path.name.encode() + b"\0" + path.read_bytes())
+    base = Path(os.environ.get("NUMBA_CACHE_DIR") or _HERE / "__pycache__")
+    return base / f"numba-{digest.hexdigest()[:16]}"
+
+
+def _use_cache_dir(path: Path) -> None:
+    """Point numba's cache at ``path``, removing the caches of earlier sources beside it."""
+    if not path.exists():
+        for old in path.parent.glob("numba-*"):
+            shutil.rmtree(old, ignore_errors=True)
+    numba.config.CACHE_DIR = str(path)  # type: ignore[attr-defined]  # NUMBA_CACHE_DIR, set late
+
+
+_use_cache_dir(_cache_dir())
+
+kernel = njit(cache=True, error_model="numpy", nogil=True)
