@@ -52,6 +52,7 @@ class ContactModel:
     max_angle: float = np.deg2rad(75.0)
     palm_in_tracker: np.ndarray = field(default_factory=lambda: np.eye(4))
     _cache: dict[bytes, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
+    _placed: dict[bytes, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
 
     def sensor_frames(self, q: np.ndarray) -> np.ndarray:
         """(4, 4, 4) sensor frames in the palm; the last result is reused while the joints hold
@@ -78,11 +79,17 @@ class Contact:
 def object_from_palm(model: ContactModel, pose: np.ndarray, palm_in_tracker: np.ndarray | None = None) -> np.ndarray:
     """4x4 transform taking palm coordinates to object coordinates.
 
-    pose: (7,) object receiver [x, y, z, qw, qx, qy, qz] in the tracker frame.
+    pose: (7,) object receiver [x, y, z, qw, qx, qy, qz] in the tracker frame. The last result is
+    reused while the pose (and palm) hold: forces come at 1 kHz, poses at 120 Hz.
     """
-    tracker_obj = pose_matrix(pose[:3], pose[3:])
     palm = model.palm_in_tracker if palm_in_tracker is None else palm_in_tracker
-    return invert(tracker_obj) @ palm
+    key = np.asarray(pose, dtype=np.float64).tobytes() + np.asarray(palm, dtype=np.float64).tobytes()
+    placed = model._placed.get(key)
+    if placed is None:
+        placed = invert(pose_matrix(pose[:3], pose[3:])) @ palm
+        model._placed.clear()
+        model._placed[key] = placed
+    return placed
 
 
 def contacts(

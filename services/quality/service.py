@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import json
 import threading
 import time
@@ -78,6 +79,7 @@ class QualityPipeline:
         self._last_rx: dict[str, float] = {}
         self._ages: dict[str, float | None] = dict.fromkeys(STREAMS)
         self._seq = 0
+        self._next_time = 0.0
         self._metrics_pub: zenoh.Publisher | None = None
 
     # inputs: run on Zenoh's threads, so they only decode and store ----------------------------
@@ -220,8 +222,9 @@ class QualityPipeline:
             out[finger] = list(reduce(rows, axis=0)) if len(rows) else value
         return out
 
-    def form_set(self, forces: Forces) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
-        """Joints and pose at the force stamp, or None (and status says which stream is stale)."""
+    def form_set(self, forces: Forces) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, dict[str, float]] | None:
+        """Joints, pose (and the tracked palm) at the force stamp with the ages used, or None (and
+        status says which stream is stale)."""
         t, bound = forces.stamp, self.config.max_age
         q = self.joints.sample(t, bound)
         pose = self.pose.sample(t, bound)
@@ -250,63 +253,71 @@ class QualityPipeline:
             from services.quality.contacts import pose_matrix
 
             palm = pose_matrix(hand.value[:3], hand.value[3:]) @ self.config.palm_in_hand_receiver
-        return q.value, pose.value, palm
+        return q.value, pose.value, palm, {"joints": q.age, "pose": pose.age}
 
     def process(self, forces: Forces) -> dict[str, Any] | None:
+        """Metrics of the set at this force sample (``seq`` is given when it is published)."""
         started = time.perf_counter()
         formed = self.form_set(forces)
         if formed is None:
             return None
-        q, pose, palm = formed
+        q, pose, palm, ages = formed
         found, states = contacts(self.config.contact, q, self.smoothed(forces), pose, palm)
         params = self.params
         result = score(found, params, self.config.reference)
-        self._seq += 1
         metrics: dict[str, Any] = {
             "v": 1,
             "stamp": forces.stamp,
-            "seq": self._seq,
+            "seq": 0,
             **result,
             "contacts": [contact_map(c) for c in found],
             "fingers": states,
             "overload": forces.overload or {},
             "params": params.to_map(),
-            "age": {
-                "joints": self._ages["joints"],
-                "pose": self._ages["pose"],
-                "set": time.time() - forces.stamp,
-            },
+            "age": {"joints": ages["joints"], "pose": ages["pose"], "set": time.time() - forces.stamp},
             "compute_time": time.perf_counter() - started,
         }
         self.svc.set_state("running")
         return metrics
 
     def run(self) -> None:
-        keys = self.svc.keys
-        self._metrics_pub = self.svc.publisher(keys.metrics)
-        min_interval = 1.0 / self.config.max_rate
-        next_time = 0.0
+        """Score sets on this thread until the service stops (one worker: a second one measured
+        slower on a 2-core machine that also runs the publishers and the router)."""
+        self._metrics_pub = self.svc.publisher(self.svc.keys.metrics)
         while not self.svc.stop.is_set():
-            if not self._wake.wait(0.1):
-                self._check_silence()
-                continue
-            now = time.monotonic()
-            if now < next_time and self.svc.wait(next_time - now):
-                break
-            with self._lock:
-                forces, self._pending = self._pending, None
-                self._wake.clear()
+            forces = self._take()
             if forces is None:
                 continue
-            next_time = time.monotonic() + min_interval
             try:
                 metrics = self.process(forces)
             except (ValueError, np.linalg.LinAlgError) as exc:
                 self.svc.counters.drop("quality_error", str(exc), self.svc.log)
                 continue
             if metrics is not None:
+                self._seq += 1
+                metrics["seq"] = self._seq
                 self.ring.add(metrics)
                 self.svc.publish(self._metrics_pub, metrics)
+
+    def _take(self) -> Forces | None:
+        """The newest pending force sample once the rate allows one, else None."""
+        if not self._wake.wait(0.1):
+            self._check_silence()
+            return None
+        with self._lock:
+            now = time.monotonic()
+            delay = self._next_time - now
+            if delay <= 0.0:
+                forces, self._pending = self._pending, None
+                self._wake.clear()
+                if forces is not None:
+                    # a slot per 1 / max_rate on average; a sample that comes a little early after a
+                    # late one still gets its slot (jitter is not a reason to coalesce)
+                    interval = 1.0 / self.config.max_rate
+                    self._next_time = max(self._next_time, now - interval) + interval
+                return forces
+        self.svc.wait(delay)
+        return None
 
     def _check_silence(self) -> None:
         now = time.monotonic()
@@ -327,6 +338,9 @@ def contact_map(contact: Contact) -> dict[str, Any]:
 def main(config: QualityConfig) -> int:
     """Run the quality service until SIGINT/SIGTERM (or ``config.stop``)."""
     warm_up()
+    # numba and LLVM leave a large heap of long-lived objects; keep the cyclic collector from
+    # walking it again and again (pauses that would hold up 1 kHz sets)
+    gc.freeze()
     with Service("quality", config) as svc:
         pipeline = QualityPipeline(svc, config)
         keys = svc.keys
