@@ -77,6 +77,27 @@ def test_hand_receiver_gives_the_same_contacts_as_a_static_palm_pose() -> None:
         np.testing.assert_allclose(a.force, b.force, atol=1e-12)
 
 
+def test_a_reused_model_follows_the_pose_and_the_palm() -> None:
+    """The cached object transform and kinematics must give what a fresh model gives."""
+    forces = {"index": [0.2, 0.1, 1.0], "thumb": [0.0, -0.3, 2.0]}
+    reused = ContactModel()
+    poses = [
+        np.array([0.36, -0.05, 0.24, 1.0, 0.0, 0.0, 0.0]),
+        np.array([0.30, 0.02, 0.2, 0.9659258, 0.0, 0.258819, 0.0]),
+    ]
+    palm = pose_matrix([0.1, 0.0, 0.0], [1, 0, 0, 0])
+    steps = [(poses[0], None, Q), (poses[1], None, Q), (poses[1], palm, Q), (poses[1], palm, Q * 0.9)]
+    for pose, placed, q in steps:
+        got, _ = contacts(reused, q, forces, pose, placed)
+        want, _ = contacts(ContactModel(), q, forces, pose, placed)
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_array_equal(a.position, b.position)
+            np.testing.assert_array_equal(a.force, b.force)
+    first, _ = contacts(reused, Q, forces, poses[0])
+    moved, _ = contacts(reused, Q, forces, poses[1])
+    assert not np.allclose(first[0].position, moved[0].position)
+
+
 @pytest.mark.parametrize(
     ("settings", "field"),
     [

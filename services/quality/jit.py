@@ -24,11 +24,11 @@ from numba import njit
 _HERE = Path(__file__).resolve().parent
 
 
-def _cache_dir() -> Path:
+def cache_dir(sources: Path, base: Path) -> Path:
+    """``base/numba-<hash>``, the hash over the numba version and every ``*.py`` in ``sources``."""
     digest = hashlib.sha256(numba.__version__.encode())
-    for path in sorted(_HERE.glob("*.py")):
+    for path in sorted(sources.glob("*.py")):
         digest.update(path.name.encode() + b"\0" + path.read_bytes())
-    base = Path(os.environ.get("NUMBA_CACHE_DIR") or _HERE / "__pycache__")
     return base / f"numba-{digest.hexdigest()[:16]}"
 
 
@@ -40,6 +40,6 @@ def _use_cache_dir(path: Path) -> None:
     numba.config.CACHE_DIR = str(path)  # type: ignore[attr-defined]  # NUMBA_CACHE_DIR, set late
 
 
-_use_cache_dir(_cache_dir())
+_use_cache_dir(cache_dir(_HERE, Path(os.environ.get("NUMBA_CACHE_DIR") or _HERE / "__pycache__")))
 
 kernel = njit(cache=True, error_model="numpy", nogil=True)
