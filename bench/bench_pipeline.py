@@ -39,7 +39,10 @@ def main() -> int:
     router, endpoint = start_router()
     with router, tempfile.TemporaryDirectory() as tmp:
         config = Path(tmp) / "quality.yaml"
-        config.write_text(yaml.safe_dump({"mu": 0.4, "max_rate": 1000, "contact": {"threshold": 0.2}}))
+        settings = {"mu": 0.4, "max_rate": 1000, "contact": {"threshold": 0.2}}
+        if len(sys.argv) > 1:  # e.g. queue=1: any top-level setting, to compare
+            settings.update({k: yaml.safe_load(v) for k, v in (a.split("=", 1) for a in sys.argv[1:])})
+        config.write_text(yaml.safe_dump(settings))
         with Proc(
             "-m",
             "services.quality",

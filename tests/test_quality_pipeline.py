@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from common.messages import Forces
 from common.sync import PoseBuffer, StreamBuffer
 from services.quality.__main__ import main as quality_main
 from services.quality.config import build_config
 from services.quality.contacts import ContactModel, contacts, invert, pose_matrix
 from services.quality.history import MetricsRing, parse_history_parameters
 from services.quality.params import QualityParams
+from services.quality.service import next_sample
 
 Q = np.deg2rad([-5, 26, 58, 51, 5, 27, 59, 51, 0, 0, 10, 10, 77, 10, 68, 11])
 
@@ -105,6 +109,8 @@ def test_a_reused_model_follows_the_pose_and_the_palm() -> None:
         ({"edges": 2}, "edges"),
         ({"smoothing": "kalman"}, "smoothing"),
         ({"history": 0}, "history"),
+        ({"queue": 0}, "queue"),
+        ({"queue": 2.5}, "queue"),
         ({"contact": {"hand": "middle"}}, "contact.hand"),
         ({"contact": {"palm_in_tracker": {"orientation": [1, 1, 0, 0]}}}, "contact.palm_in_tracker.orientation"),
         ({"contact": {"mounts": {"pinky": {}}}}, "mounts.pinky"),
@@ -143,7 +149,6 @@ def test_params_update_and_history_parameters() -> None:
 
 
 def test_median_smoothing_rejects_a_spike() -> None:
-    from common.messages import Forces
     from common.service import Service
     from services.quality.service import QualityConfig, QualityPipeline
 
@@ -156,3 +161,16 @@ def test_median_smoothing_rejects_a_spike() -> None:
     assert pipeline.smoothed(newest)["index"][2] == pytest.approx(1.0)
     config.smoothing = "none"
     assert pipeline.smoothed(newest)["index"][2] == 1.0
+
+
+def test_waiting_samples_are_scored_in_order_at_the_full_rate_and_newest_below_it() -> None:
+    def queue() -> deque[Forces]:
+        return deque(Forces(1.0 + 0.001 * k, k, {"index": [0.0, 0.0, 1.0]}) for k in range(5))
+
+    full = queue()
+    taken = [next_sample(full, 0.001) for _ in range(6)]
+    assert [f.seq if f else None for f, _ in taken] == [0, 1, 2, 3, 4, None]
+    assert all(n == 0 for _, n in taken)
+    slow = queue()
+    newest, coalesced = next_sample(slow, 0.01)  # max_rate 100 Hz, forces at 1 kHz
+    assert newest is not None and newest.seq == 4 and coalesced == 4 and not slow

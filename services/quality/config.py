@@ -91,6 +91,9 @@ def build_config(data: dict[str, Any], common: dict[str, Any]) -> QualityConfig:
     if len(ref) != 3 or not all(math.isfinite(x) for x in ref):
         raise ValueError("reference: expected [x, y, z] in metres")
     max_rate = _number(data, "max_rate", 100.0, 0.1)
+    queue = data.get("queue", 4)
+    if isinstance(queue, bool) or not isinstance(queue, int) or not 1 <= queue <= 1000:
+        raise ValueError(f"queue: expected an integer from 1 to 1000, got {queue!r}")
     hand_receiver = data.get("hand_receiver") or {}
     if not isinstance(hand_receiver, dict):
         raise ValueError("hand_receiver: expected {key: ..., palm_in_receiver: {...}}")
@@ -100,6 +103,7 @@ def build_config(data: dict[str, Any], common: dict[str, Any]) -> QualityConfig:
         contact=contact,
         max_age=_number(data, "max_age", 0.05, 0.0),
         max_rate=min(max_rate, 10000.0),
+        queue=queue,
         history=history,
         smoothing=smoothing,
         smoothing_window=window,

@@ -33,6 +33,7 @@ class QualityConfig(ServiceConfig):
     contact: ContactModel = field(default_factory=ContactModel)
     max_age: float = 0.05  # s: joints and pose must be this close to the force stamp
     max_rate: float = 100.0  # Hz: metrics published at most this often
+    queue: int = 4  # force samples that may wait for the worker (it catches up after a stall)
     history: int = 1000  # metrics kept for history queries
     smoothing: str = "none"  # none | mean | median over the last `smoothing_window` force samples
     smoothing_window: int = 5
@@ -61,6 +62,22 @@ def decode_request(query: zenoh.Query, cap: int) -> tuple[Any, bool]:
         raise ValueError(f"payload: not JSON ({exc})") from None
 
 
+def next_sample(pending: deque[Forces], interval: float) -> tuple[Forces | None, int]:
+    """Pop the force sample to score next from ``pending`` (oldest first); also how many waiting
+    samples were coalesced on the way.
+
+    A waiting sample is coalesced when the next one is less than half a rate interval newer (the
+    rate would not give both a slot); of the rest the oldest is taken. So below the force rate the
+    newest sample is scored, and at the full rate every sample, in order, the worker catching up
+    after a stall.
+    """
+    coalesced = 0
+    while len(pending) > 1 and pending[1].stamp - pending[0].stamp < 0.5 * interval:
+        pending.popleft()
+        coalesced += 1
+    return (pending.popleft() if pending else None), coalesced
+
+
 class QualityPipeline:
     """Subscriptions feed buffers; one worker thread forms sets, scores them and publishes."""
 
@@ -72,7 +89,7 @@ class QualityPipeline:
         self.pose = PoseBuffer("pose")
         self.hand_pose = PoseBuffer("hand_pose")
         self.ring = MetricsRing(config.history)
-        self._pending: Forces | None = None
+        self._pending: deque[Forces] = deque(maxlen=config.queue)  # oldest first
         self._recent: deque[Forces] = deque(maxlen=max(1, config.smoothing_window))
         self._wake = threading.Event()
         self._lock = threading.Lock()
@@ -127,9 +144,9 @@ class QualityPipeline:
                 self.svc.counters.drop(reason, f"stamp {msg.stamp}", self.svc.log)
                 return
             self._recent.append(msg)
-            if self._pending is not None:
-                self.svc.counters.inc("coalesced_forces")  # newer sample arrived before evaluation
-            self._pending = msg
+            if len(self._pending) == self._pending.maxlen:
+                self.svc.counters.inc("coalesced_forces")  # the oldest waiting sample gives way
+            self._pending.append(msg)
         self._wake.set()
 
     def on_params(self, sample: zenoh.Sample) -> None:
@@ -300,21 +317,23 @@ class QualityPipeline:
                 self.svc.publish(self._metrics_pub, metrics)
 
     def _take(self) -> Forces | None:
-        """The newest pending force sample once the rate allows one, else None."""
+        """The next force sample to score once the rate allows one (:func:`next_sample`), else None."""
         if not self._wake.wait(0.1):
             self._check_silence()
             return None
+        interval = 1.0 / self.config.max_rate
         with self._lock:
             now = time.monotonic()
             delay = self._next_time - now
             if delay <= 0.0:
-                forces, self._pending = self._pending, None
-                self._wake.clear()
+                forces, coalesced = next_sample(self._pending, interval)
+                if coalesced:
+                    self.svc.counters.inc("coalesced_forces", coalesced)
+                if not self._pending:
+                    self._wake.clear()
                 if forces is not None:
-                    # a slot per 1 / max_rate on average; a sample that comes a little early after a
-                    # late one still gets its slot (jitter is not a reason to coalesce)
-                    interval = 1.0 / self.config.max_rate
-                    self._next_time = max(self._next_time, now - interval) + interval
+                    # a slot per interval on average, with credit for catching up after a stall
+                    self._next_time = max(self._next_time, now - self.config.queue * interval) + interval
                 return forces
         self.svc.wait(delay)
         return None
