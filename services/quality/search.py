@@ -183,11 +183,16 @@ def _clip(
 
 
 @kernel
-def _on_arc(arc: tuple[int, float, float, float, float], z0: float, z1: float, slack: float) -> bool:
+def _arc_sides(arc: tuple[int, float, float, float, float], z0: float, z1: float, tol2: float) -> tuple[bool, bool]:
+    """Whether z/|z| and -z/|z| lie on the arc, within the angular slack (tol2 = slack^2 |z|^2),
+    for an unnormalised z: no square root for the many perpendiculars that miss it."""
     state, lo0, lo1, hi0, hi1 = arc
     if state == _FULL:
-        return True
-    return lo0 * z1 - lo1 * z0 >= -slack and z0 * hi1 - z1 * hi0 >= -slack
+        return True, True
+    a = lo0 * z1 - lo1 * z0
+    b = z0 * hi1 - z1 * hi0
+    a_near, b_near = a * a <= tol2, b * b <= tol2
+    return (a >= 0.0 or a_near) and (b >= 0.0 or b_near), (a <= 0.0 or a_near) and (b <= 0.0 or b_near)
 
 
 @kernel
@@ -363,13 +368,18 @@ def _last_edge(
             e = dirs[c, 0, j, 0, t]
             y1 += e * basis[k1, t]
             y2 += e * basis[k1 + 1, t]
-        yn = np.sqrt(y1 * y1 + y2 * y2)
-        if yn <= cand_rel * lengths[c, 0, j, 0]:
+        yy = y1 * y1 + y2 * y2
+        limit = cand_rel * lengths[c, 0, j, 0]
+        if yy <= limit * limit:
             continue  # the edge lies in the span already chosen
+        plus, minus = _arc_sides(arc, -y2, y1, slack * slack * yy)
+        if not (plus or minus):
+            continue
+        yn = np.sqrt(yy)
         for sign in (1.0, -1.0):
-            s0, s1 = -sign * y2 / yn, sign * y1 / yn
-            if not _on_arc(arc, s0, s1, slack):
+            if not (plus if sign > 0.0 else minus):
                 continue
+            s0, s1 = -sign * y2 / yn, sign * y1 / yn
             for t in range(dim):
                 u[t] = s0 * basis[k1, t] + s1 * basis[k1 + 1, t]
             if _passes(u, fstack, f1, valid_rel) and _face_passes(u, funcs, c, 0, j, valid_rel):
@@ -441,13 +451,18 @@ def _two_edges(
         for j2 in range(n2):
             y0, y1, y2 = edges[j2, 0], edges[j2, 1], edges[j2, 2]
             ya, yb = y0 * q0 + y1 * q1 + y2 * q2, y0 * p0 + y1 * p1 + y2 * p2
-            yn = np.sqrt(ya * ya + yb * yb)
-            if yn <= cand_rel * lengths[c2, 0, j2, 0]:
+            yy = ya * ya + yb * yb
+            limit = cand_rel * lengths[c2, 0, j2, 0]
+            if yy <= limit * limit:
                 continue  # the second edge lies in the span already chosen
+            plus, minus = _arc_sides(arc, -yb, ya, slack * slack * yy)
+            if not (plus or minus):
+                continue
+            yn = np.sqrt(yy)
             for sign in (1.0, -1.0):
-                s0, s1 = -sign * yb / yn, sign * ya / yn
-                if not _on_arc(arc, s0, s1, slack):
+                if not (plus if sign > 0.0 else minus):
                     continue
+                s0, s1 = -sign * yb / yn, sign * ya / yn
                 u0, u1, u2 = s0 * q0 + s1 * p0, s0 * q1 + s1 * p1, s0 * q2 + s1 * p2
                 ok = True
                 for r in range(f1):
