@@ -166,17 +166,24 @@ def _clip(
     half-plane's boundary. Ends within ``slack`` (angle) of the boundary count as inside.
     """
     state, lo0, lo1, hi0, hi1 = arc
-    gn = np.sqrt(a * a + b * b)
-    if state == _EMPTY or gn <= _WEAK:
+    g2 = a * a + b * b
+    if state == _EMPTY or g2 <= _WEAK * _WEAK:
         return arc  # a test nearly orthogonal to the plane is left to the full tests
     if state == _FULL:
+        gn = np.sqrt(g2)
         return _ARC, b / gn, -a / gn, -b / gn, a / gn
-    lo_in = a * lo0 + b * lo1 >= -slack * gn
-    hi_in = a * hi0 + b * hi1 >= -slack * gn
+    # an end is inside when (a, b).end >= -slack |(a, b)|, compared squared: most clips keep the
+    # arc, and then need no square root
+    tol2 = slack * slack * g2
+    lo = a * lo0 + b * lo1
+    hi = a * hi0 + b * hi1
+    lo_in = lo >= 0.0 or lo * lo <= tol2
+    hi_in = hi >= 0.0 or hi * hi <= tol2
     if lo_in and hi_in:
         return arc
     if not lo_in and not hi_in:
         return _EMPTY, lo0, lo1, hi0, hi1
+    gn = np.sqrt(g2)
     if lo_in:
         return _ARC, lo0, lo1, -b / gn, a / gn
     return _ARC, b / gn, -a / gn, hi0, hi1
