@@ -5,7 +5,7 @@ whose directions add up to D - 1 dimensions (D = 6 for the Minkowski sum, 7 for 
 it counts only when every chosen face supports its contact in direction u (the face tests, unit
 functionals phi with u.phi >= -valid_rel). The search goes contact by contact, keeping an
 orthonormal basis of the directions chosen so far (Gram-Schmidt), so each level costs a few dot
-products instead of a determinant per candidate. Two prunings, both exact:
+products instead of a determinant per candidate. The prunings are all exact:
 
 * When D - 2 directions are chosen and the last contact adds one edge, u lies on a circle of the
   2-D complement; the tests chosen so far cut it to one arc, an empty arc drops every last edge at
