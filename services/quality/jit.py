@@ -33,7 +33,11 @@ def cache_dir(sources: Path, base: Path) -> Path:
 
 
 def _use_cache_dir(path: Path) -> None:
-    """Point numba's cache at ``path``, removing the caches of earlier sources beside it."""
+    """Point numba's cache at ``path``, removing the caches of earlier sources beside it; when that
+    folder is not writable (a read-only install), at the same name under ~/.cache/graspq, so numba
+    never falls back to its own per-file cache."""
+    if not os.access(path.parent if path.parent.exists() else path.parent.parent, os.W_OK):
+        path = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "graspq" / path.name
     if not path.exists():
         for old in path.parent.glob("numba-*"):
             shutil.rmtree(old, ignore_errors=True)
