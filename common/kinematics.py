@@ -42,20 +42,6 @@ def transform(xyz: Sequence[float] = (0, 0, 0), rpy: Sequence[float] = (0, 0, 0)
     return t
 
 
-def axis_rotation(axis: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Batch of 4x4 rotations about a unit ``axis`` (3,) by angles ``q`` (...,) -> (..., 4, 4)."""
-    k = np.asarray(axis, dtype=np.float64)
-    k = k / np.linalg.norm(k)
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    q = np.asarray(q, dtype=np.float64)
-    s, c = np.sin(q)[..., None, None], np.cos(q)[..., None, None]
-    r = np.eye(3) + s * kx + (1.0 - c) * (kx @ kx)
-    out = np.zeros((*q.shape, 4, 4))
-    out[..., :3, :3] = r
-    out[..., 3, 3] = 1.0
-    return out
-
-
 @dataclass(frozen=True)
 class Joint:
     """One revolute joint: fixed origin (parent to joint frame) then rotation about ``axis``."""

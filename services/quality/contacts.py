@@ -9,7 +9,7 @@ tracker frame (or is tracked by a second receiver).
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,6 +35,16 @@ def invert(transform: np.ndarray) -> np.ndarray:
     return out
 
 
+def _latest(cache: dict[bytes, np.ndarray], key: bytes, compute: Callable[[], np.ndarray]) -> np.ndarray:
+    """A one-entry cache: the value for ``key``, computed only when the key changed."""
+    value = cache.get(key)
+    if value is None:
+        value = compute()
+        cache.clear()
+        cache[key] = value
+    return value
+
+
 @dataclass
 class ContactModel:
     """Sensor geometry and the frames needed to express contacts on the object.
@@ -58,12 +68,7 @@ class ContactModel:
         """(4, 4, 4) sensor frames in the palm; the last result is reused while the joints hold
         (forces come at 1 kHz, joints at 333 Hz)."""
         key = np.asarray(q, dtype=np.float64).tobytes()
-        frames = self._cache.get(key)
-        if frames is None:
-            frames = self.hand.sensor_frames(np.frombuffer(key), self.mounts)
-            self._cache.clear()
-            self._cache[key] = frames
-        return frames
+        return _latest(self._cache, key, lambda: self.hand.sensor_frames(np.frombuffer(key), self.mounts))
 
 
 @dataclass(frozen=True)
@@ -84,12 +89,7 @@ def object_from_palm(model: ContactModel, pose: np.ndarray, palm_in_tracker: np.
     """
     palm = model.palm_in_tracker if palm_in_tracker is None else palm_in_tracker
     key = np.asarray(pose, dtype=np.float64).tobytes() + np.asarray(palm, dtype=np.float64).tobytes()
-    placed = model._placed.get(key)
-    if placed is None:
-        placed = invert(pose_matrix(pose[:3], pose[3:])) @ palm
-        model._placed.clear()
-        model._placed[key] = placed
-    return placed
+    return _latest(model._placed, key, lambda: invert(pose_matrix(pose[:3], pose[3:])) @ palm)
 
 
 def contacts(

@@ -24,7 +24,7 @@ from . import search
 from .faces import assignments, minkowski_faces, union_faces
 from .jit import kernel
 from .tolerances import CANDIDATE_REL, FORCE_CLOSURE_REL, RANK_REL, VALID_REL
-from .wrenches import Array, forces_of, frames_of, maps_of, wrenches_of
+from .wrenches import Array, as_rows, forces_of, frames_of, maps_of, wrenches_of
 
 
 @dataclass(frozen=True)
@@ -155,15 +155,17 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights):
     best = np.full(ncase, np.inf)
     faces = minkowski_faces(maps, forces, frames)
     _run_search(faces, search.MINKOWSKI, np.zeros((0, 6)), wrenches, weights, best)
-    union = union_faces(maps, forces, frames, wrenches)  # the tests do not depend on the scales
     for c in range(ncase):
         top = 0.0
         for i in range(n):
             top = max(top, weights[c, i])
         closed[c] = ranked[c] and best[c] > FORCE_CLOSURE_REL * top * largest
-        if closed[c]:
-            q[c] = best[c]
-            q_sum[c] = _union_case(union, wrenches, weights[c])
+    if closed.any():
+        union = union_faces(maps, forces, frames, wrenches)  # the tests do not depend on the scales
+        for c in range(ncase):
+            if closed[c]:
+                q[c] = best[c]
+                q_sum[c] = _union_case(union, wrenches, weights[c])
     return q, q_sum, closed
 
 
@@ -197,16 +199,14 @@ def grasp_quality(
     -------
     GraspQuality; a case that is not force closure has both values 0.
     """
-    positions = np.ascontiguousarray(np.asarray(positions, dtype=np.float64).reshape(-1, 3))
-    n = positions.shape[0]
+    points = as_rows(positions, -1)
+    n = points.shape[0]
     ref = np.zeros(3) if reference is None else np.asarray(reference, dtype=np.float64).reshape(3)
-    axes = np.ascontiguousarray(np.asarray(axes, dtype=np.float64).reshape(n, 3))
-    tang = np.full((n, 3), np.nan) if tangents is None else np.asarray(tangents, dtype=np.float64).reshape(n, 3)
     cases = [np.ones(n)]
     if magnitudes is not None:
         cases.append(np.asarray(magnitudes, dtype=np.float64).reshape(n))
     q, q_sum, closed = _core(
-        positions, axes, np.ascontiguousarray(tang), float(mu), int(m), float(rho), np.ascontiguousarray(ref),
+        points, as_rows(axes, n), as_rows(tangents, n), float(mu), int(m), float(rho), np.ascontiguousarray(ref),
         np.stack(cases),
     )  # fmt: skip
     results = [

@@ -190,6 +190,23 @@ def _clip(
 
 
 @kernel
+def _perpendicular(
+    arc: tuple[int, float, float, float, float], y1: float, y2: float, limit: float, slack: float
+) -> tuple[bool, bool, float, float]:
+    """The unit perpendicular z of an edge projected to (y1, y2) in the arc's plane, and whether z
+    and -z lie on the arc; neither when |y| <= ``limit`` (the edge lies in the span already
+    chosen). The square root is taken only for the few that reach the arc."""
+    yy = y1 * y1 + y2 * y2
+    if yy <= limit * limit:
+        return False, False, 0.0, 0.0
+    plus, minus = _arc_sides(arc, -y2, y1, slack * slack * yy)
+    if not (plus or minus):
+        return False, False, 0.0, 0.0
+    yn = np.sqrt(yy)
+    return plus, minus, -y2 / yn, y1 / yn
+
+
+@kernel
 def _arc_sides(arc: tuple[int, float, float, float, float], z0: float, z1: float, tol2: float) -> tuple[bool, bool]:
     """Whether z/|z| and -z/|z| lie on the arc, within the angular slack (tol2 = slack^2 |z|^2),
     for an unnormalised z: no square root for the many perpendiculars that miss it."""
@@ -375,18 +392,11 @@ def _last_edge(
             e = dirs[c, 0, j, 0, t]
             y1 += e * basis[k1, t]
             y2 += e * basis[k1 + 1, t]
-        yy = y1 * y1 + y2 * y2
-        limit = cand_rel * lengths[c, 0, j, 0]
-        if yy <= limit * limit:
-            continue  # the edge lies in the span already chosen
-        plus, minus = _arc_sides(arc, -y2, y1, slack * slack * yy)
-        if not (plus or minus):
-            continue
-        yn = np.sqrt(yy)
+        plus, minus, z0, z1 = _perpendicular(arc, y1, y2, cand_rel * lengths[c, 0, j, 0], slack)
         for sign in (1.0, -1.0):
             if not (plus if sign > 0.0 else minus):
                 continue
-            s0, s1 = -sign * y2 / yn, sign * y1 / yn
+            s0, s1 = sign * z0, sign * z1
             for t in range(dim):
                 u[t] = s0 * basis[k1, t] + s1 * basis[k1 + 1, t]
             if _passes(u, fstack, f1, valid_rel) and _face_passes(u, funcs, c, 0, j, valid_rel):
@@ -458,18 +468,11 @@ def _two_edges(
         for j2 in range(n2):
             y0, y1, y2 = edges[j2, 0], edges[j2, 1], edges[j2, 2]
             ya, yb = y0 * q0 + y1 * q1 + y2 * q2, y0 * p0 + y1 * p1 + y2 * p2
-            yy = ya * ya + yb * yb
-            limit = cand_rel * lengths[c2, 0, j2, 0]
-            if yy <= limit * limit:
-                continue  # the second edge lies in the span already chosen
-            plus, minus = _arc_sides(arc, -yb, ya, slack * slack * yy)
-            if not (plus or minus):
-                continue
-            yn = np.sqrt(yy)
+            plus, minus, z0, z1 = _perpendicular(arc, ya, yb, cand_rel * lengths[c2, 0, j2, 0], slack)
             for sign in (1.0, -1.0):
                 if not (plus if sign > 0.0 else minus):
                     continue
-                s0, s1 = -sign * yb / yn, sign * ya / yn
+                s0, s1 = sign * z0, sign * z1
                 u0, u1, u2 = s0 * q0 + s1 * p0, s0 * q1 + s1 * p1, s0 * q2 + s1 * p2
                 ok = True
                 for r in range(f1):

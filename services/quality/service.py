@@ -273,7 +273,7 @@ class QualityPipeline:
         return q.value, pose.value, palm, {"joints": q.age, "pose": pose.age}
 
     def process(self, forces: Forces) -> dict[str, Any] | None:
-        """Metrics of the set at this force sample (``seq`` is given when it is published)."""
+        """Metrics of the set at this force sample, or None when a stream is stale."""
         started = time.perf_counter()
         formed = self.form_set(forces)
         if formed is None:
@@ -282,10 +282,11 @@ class QualityPipeline:
         found, states = contacts(self.config.contact, q, self.smoothed(forces), pose, palm)
         params = self.params
         result = score(found, params, self.config.reference)
+        self._seq += 1
         metrics: dict[str, Any] = {
             "v": 1,
             "stamp": forces.stamp,
-            "seq": 0,
+            "seq": self._seq,
             **result,
             "contacts": [contact_map(c) for c in found],
             "fingers": states,
@@ -311,8 +312,6 @@ class QualityPipeline:
                 self.svc.counters.drop("quality_error", str(exc), self.svc.log)
                 continue
             if metrics is not None:
-                self._seq += 1
-                metrics["seq"] = self._seq
                 self.ring.add(metrics)
                 self.svc.publish(self._metrics_pub, metrics)
 

@@ -101,7 +101,9 @@ def wrenches_of(maps: Array, forces: Array) -> Array:
     return out
 
 
-def _rows(x: Array | None, n: int) -> Array:
+def as_rows(x: Array | None, n: int) -> Array:
+    """``x`` as a contiguous float (n, 3) array (n = -1: as many rows as it has); None gives n rows
+    of NaN (for tangents: "use the default rule")."""
     if x is None:
         return np.full((n, 3), np.nan)
     return np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape(n, 3))
@@ -119,8 +121,8 @@ def pyramid_frames(axes: Array, tangents: Array | None = None) -> Array:
     -------
     (n, 3, 3) array, ``frames[i] = [e1, e2, e3]`` as rows.
     """
-    a = _rows(axes, len(axes))
-    return frames_of(a, _rows(tangents, a.shape[0]))
+    a = as_rows(axes, -1)
+    return frames_of(a, as_rows(tangents, a.shape[0]))
 
 
 def pyramid_forces(frames: Array, mu: float, m: int) -> Array:
@@ -130,7 +132,7 @@ def pyramid_forces(frames: Array, mu: float, m: int) -> Array:
 
 def wrench_maps(positions: Array, reference: Array, rho: float) -> Array:
     """Linear maps f -> [f; rho r x f], shape (n, 6, 3), r = position - reference."""
-    p = _rows(positions, len(positions))
+    p = as_rows(positions, -1)
     return maps_of(p, np.ascontiguousarray(np.asarray(reference, dtype=np.float64).reshape(3)), float(rho))
 
 
