@@ -15,18 +15,19 @@ conv(0, F_0..F_{m-1}) in f-space, with v = maps_i^T u, so phi = maps_i x:
   same at its two ends; polygon: v.e1 >= 0.
 
 Packed layout (see ``search.search``): dirs (n, 3, K, 3, D) by contact, face dimension - 1 and
-option; funcs (n, 3, K, 3, D); counts (n, 3).
+option; funcs (n, 3, K, 3, D); counts (n, 3); points (n, 3, K, D), a point of each face, for the
+search's value bound (Minkowski only: the union's bound needs none).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .jit import kernel
+from .jit import kernel, leaf
 from .wrenches import Array
 
 
-@kernel
+@leaf
 def _put(out: Array, maps: Array, i: int, x0: float, x1: float, x2: float, unit: bool) -> None:
     """out[:6] = maps[i] @ x, scaled to unit length when ``unit`` (zero stays zero)."""
     norm = 0.0
@@ -39,7 +40,7 @@ def _put(out: Array, maps: Array, i: int, x0: float, x1: float, x2: float, unit:
             out[d] /= norm
 
 
-@kernel
+@leaf
 def _put_diff(out: Array, maps: Array, i: int, a: Array, b: Array, unit: bool) -> None:
     _put(out, maps, i, a[0] - b[0], a[1] - b[1], a[2] - b[2], unit)
 
@@ -53,6 +54,7 @@ def minkowski_faces(maps: Array, forces: Array, frames: Array):
     dirs = np.zeros((n, 3, width, 3, 6))
     funcs = np.zeros((n, 3, width, 3, 6))
     counts = np.zeros((n, 3), np.int64)
+    points = np.zeros((n, 3, width, 6))  # the apex for every face that contains it
     for i in range(n):
         counts[i, 0], counts[i, 1], counts[i, 2] = 2 * m, m + 1, 1
         f = forces[i]
@@ -70,6 +72,7 @@ def minkowski_faces(maps: Array, forces: Array, frames: Array):
             _put(funcs[i, 0, b, 0], maps, i, fj[0], fj[1], fj[2], True)
             _put_diff(funcs[i, 0, b, 1], maps, i, fj, prev, True)
             _put_diff(funcs[i, 0, b, 2], maps, i, nxt, nxt2, True)
+            _put(points[i, 0, b], maps, i, fj[0], fj[1], fj[2], False)
             # side triangle (0, F_j, F_{j+1})
             _put(dirs[i, 1, j, 0], maps, i, fj[0], fj[1], fj[2], False)
             _put(dirs[i, 1, j, 1], maps, i, nxt[0], nxt[1], nxt[2], False)
@@ -78,11 +81,12 @@ def minkowski_faces(maps: Array, forces: Array, frames: Array):
         dirs[i, 1, m, 0] = dirs[i, 0, m, 0]
         dirs[i, 1, m, 1] = dirs[i, 0, m + 1, 0]
         _put(funcs[i, 1, m, 0], maps, i, e1[0], e1[1], e1[2], True)
+        _put(points[i, 1, m], maps, i, f[0, 0], f[0, 1], f[0, 2], False)
         # the whole pyramid: the three columns of maps_i
         for r in range(3):
             for d in range(6):
                 dirs[i, 2, 0, r, d] = maps[i, d, r]
-    return dirs, funcs, counts
+    return dirs, funcs, counts, points
 
 
 @kernel
@@ -114,7 +118,7 @@ def union_faces(maps: Array, forces: Array, frames: Array, wrenches: Array):
         for r in range(3):  # three base vertices span the lifted polygon
             dirs[i, 2, 0, r] = dirs[i, 0, r, 0]
         _put(funcs[i, 2, 0, 0], maps, i, e1[0], e1[1], e1[2], True)
-    return dirs, funcs, counts
+    return dirs, funcs, counts, np.zeros((n, 3, m, 7))
 
 
 @kernel

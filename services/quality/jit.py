@@ -47,3 +47,8 @@ def _use_cache_dir(path: Path) -> None:
 _use_cache_dir(cache_dir(_HERE, Path(os.environ.get("NUMBA_CACHE_DIR") or _HERE / "__pycache__")))
 
 kernel = njit(cache=True, error_model="numpy", nogil=True)
+#: For helpers that allocate nothing: compiled without numba's reference counting (its private
+#: ``_nrt`` option), so a call no longer increments and decrements every array argument with an
+#: atomic instruction. Those were a tenth of the search's time, also after LLVM inlined the helper.
+#: A numba without the option fails on import, in every test, not silently.
+leaf = njit(cache=True, error_model="numpy", nogil=True, _nrt=False)  # type: ignore[call-overload]

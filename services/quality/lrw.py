@@ -58,10 +58,10 @@ class GraspQuality:
 @kernel
 def _run_search(faces, mode, extra, points, weights, best):
     """Every face assignment of the packed ``faces`` (faces.py) through ``search.search``."""
-    dirs, funcs, counts = faces
+    dirs, funcs, counts, face_points = faces
     lev_c, lev_d, lev_n = assignments(dirs.shape[0], dirs.shape[4] - 1)
     search.search(
-        dirs, funcs, counts, lev_c, lev_d, lev_n, extra, mode, points, weights,
+        dirs, funcs, counts, face_points, lev_c, lev_d, lev_n, extra, mode, points, weights,
         VALID_REL, CANDIDATE_REL, search.SLACK, best,
     )  # fmt: skip
 
@@ -89,7 +89,7 @@ def _full_rank(wrenches: Array, scales: Array) -> bool:
 @kernel
 def _union_case(union, wrenches: Array, scales: Array) -> float:
     """Q'_LRW search for one case: the contacts with s_i > 0, lifted directions (s_i w_ij, -1)."""
-    dirs, funcs, counts = union
+    dirs, funcs, counts, face_points = union
     n, m = wrenches.shape[0], wrenches.shape[1]
     k = 0
     for i in range(n):
@@ -115,8 +115,8 @@ def _union_case(union, wrenches: Array, scales: Array) -> float:
     extra = np.zeros((1, 7))
     extra[0, 6] = 1.0  # t >= 0: the facet lies on the far side of the origin
     best = np.full(1, np.inf)
-    faces = (scaled, tests, kept)
-    _run_search(faces, search.UNION, extra, points, np.ones((1, 1)), best)
+    faces = (scaled, tests, kept, face_points[:k])
+    _run_search(faces, search.UNION, extra, points, np.ones((1, k)), best)
     return best[0]
 
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .jit import kernel
+from .jit import kernel, leaf
 
 MINKOWSKI = 0
 UNION = 1
@@ -34,12 +34,19 @@ _WEAK = 1e-3
 #: angular slack of the arc (rad), >= VALID_REL / _WEAK with a margin
 SLACK = 2e-4
 _FULL, _ARC, _EMPTY = 0, 1, 2
+#: a half circle cut by the exactly opposite half-plane (both ends within this of its boundary,
+#: relative; rounding only) keeps nothing but its two ends, and no facet needs those (see _clip)
+_TIGHT = 1e-12
+#: a projected pyramid with |det(a_0, a_1, a_2)| at most this times the three edge lengths is
+#: treated as flat: its normal fan is not used (see _fan_normals)
+_FLAT = 1e-6
 
 
-@kernel
+@leaf
 def _orthogonalise(basis: np.ndarray, k: int, rel: float) -> bool:
-    """Orthogonalise basis[k] against basis[:k] (twice, for accuracy) and normalise it; False when
-    it is (numerically) in their span."""
+    """Orthogonalise basis[k] against basis[:k] and normalise it; False when it is (numerically)
+    in their span. Classical Gram-Schmidt, twice for accuracy: the k projections of a pass are
+    independent, so they overlap in the pipeline. Row ``dim`` of basis holds the coefficients."""
     dim = basis.shape[1]
     norm0 = 0.0
     for t in range(dim):
@@ -51,6 +58,9 @@ def _orthogonalise(basis: np.ndarray, k: int, rel: float) -> bool:
             c = 0.0
             for t in range(dim):
                 c += basis[s, t] * basis[k, t]
+            basis[dim, s] = c
+        for s in range(k):
+            c = basis[dim, s]
             for t in range(dim):
                 basis[k, t] -= c * basis[s, t]
     norm = 0.0
@@ -64,7 +74,7 @@ def _orthogonalise(basis: np.ndarray, k: int, rel: float) -> bool:
     return True
 
 
-@kernel
+@leaf
 def _complete(basis: np.ndarray, k: int) -> None:
     """basis[k] = a unit vector orthogonal to basis[:k] (from the best conditioned unit axis)."""
     dim = basis.shape[1]
@@ -81,7 +91,7 @@ def _complete(basis: np.ndarray, k: int) -> None:
     _orthogonalise(basis, k, 0.0)
 
 
-@kernel
+@leaf
 def _passes(u: np.ndarray, funcs: np.ndarray, count: int, tol: float) -> bool:
     for r in range(count):
         c = 0.0
@@ -92,7 +102,7 @@ def _passes(u: np.ndarray, funcs: np.ndarray, count: int, tol: float) -> bool:
     return True
 
 
-@kernel
+@leaf
 def _face_passes(u: np.ndarray, funcs: np.ndarray, c: int, dm1: int, j: int, tol: float) -> bool:
     """u passes the tests of face option j of dimension dm1 + 1 of contact c (indexed in place,
     no views in the hot loop)."""
@@ -105,7 +115,7 @@ def _face_passes(u: np.ndarray, funcs: np.ndarray, c: int, dm1: int, j: int, tol
     return True
 
 
-@kernel
+@leaf
 def _offer(
     u: np.ndarray, mode: int, points: np.ndarray, weights: np.ndarray, best: np.ndarray, vals: np.ndarray
 ) -> None:
@@ -180,6 +190,10 @@ def _clip(
     lo_in = lo >= 0.0 or lo * lo <= tol2
     hi_in = hi >= 0.0 or hi * hi <= tol2
     if lo_in and hi_in:
+        tight2 = _TIGHT * _TIGHT * g2
+        half = lo0 * hi0 + lo1 * hi1 < 0.0 and lo * lo <= tight2 and hi * hi <= tight2
+        if half and b * lo0 - a * lo1 < 0.0:  # the exact opposite of the half-plane that made it
+            return _EMPTY, lo0, lo1, hi0, hi1
         return arc
     if not lo_in and not hi_in:
         return _EMPTY, lo0, lo1, hi0, hi1
@@ -220,6 +234,16 @@ def _arc_sides(arc: tuple[int, float, float, float, float], z0: float, z1: float
 
 
 @kernel
+def _arc_min(arc: tuple[int, float, float, float, float], a: float, b: float, slack: float) -> float:
+    """A lower bound of (a, b).z over the unit z on the arc, widened by twice its angular slack."""
+    state, lo0, lo1, hi0, hi1 = arc
+    gn = np.sqrt(a * a + b * b)
+    if state == _FULL or _arc_sides(arc, -a, -b, slack * slack * gn * gn)[0]:
+        return -gn  # the minimiser -(a, b)/|(a, b)| is on the arc
+    return min(a * lo0 + b * lo1, a * hi0 + b * hi1) - 2.0 * slack * gn
+
+
+@leaf
 def _cone_empty(pre: np.ndarray, f1: int, slack: float) -> bool:
     """No unit z in R^3 passes z.pre[r] >= 0 for r < f1 (with the arcs' slack): every test
     plane's circle is cut away by the other tests. Tests shorter than ``_WEAK`` are left out."""
@@ -262,6 +286,7 @@ def search(
     dirs,  # (n, 3, K, 3, D) face directions by contact, dimension - 1, option
     funcs,  # (n, 3, K, F, D) face tests (unit rows, zero rows are padding)
     counts,  # (n, 3) options per contact and dimension
+    face_points,  # (n, 3, K, D) a point of each face (Minkowski; unused for the union)
     lev_c,  # (A, L) contacts of each assignment, by decreasing face dimension
     lev_d,  # (A, L) their face dimensions (0 after the last level)
     lev_n,  # (A,) levels of each assignment
@@ -280,7 +305,7 @@ def search(
     nf = funcs.shape[3]
     n_assign, max_lev = lev_c.shape
     ncase = best.shape[0]
-    basis = np.zeros((dim + 1, dim))
+    basis = np.zeros((dim + 1, dim))  # the chosen directions, orthonormal; the last row is scratch
     fstack = np.zeros((extra.shape[0] + max_lev * nf, dim))
     fstack[: extra.shape[0]] = extra
     lengths = np.zeros((n, 3, width, 3))  # of every face direction, for the dependence tests
@@ -292,14 +317,21 @@ def search(
                     for t in range(dim):
                         acc += dirs[c, d, j, r, t] ** 2
                     lengths[c, d, j, r] = np.sqrt(acc)
-    pre = np.zeros((fstack.shape[0], 3))  # scratch of _two_edges: tests and edges projected
+    pre = np.zeros((fstack.shape[0] + ncase, 3))  # scratch of _two_edges: tests and bounds projected
     edges = np.zeros((width, 3))
     plane = np.zeros((2, dim))
+    normals = np.zeros((width + 1, 3))  # scratch of _two_edges: the second pyramid's normal fan
+    cosines = np.zeros(width + 1)
     kbase = np.zeros(max_lev + 1, np.int64)
     fbase = np.zeros(max_lev + 1, np.int64)
     idx = np.zeros(max_lev + 1, np.int64)
     u = np.zeros(dim)
     vals = np.zeros(ncase)
+    # value bound: a lower bound of every candidate's value is linear in u on each level's
+    # directions, u.bounds[level, case] (see _arc_prunes)
+    bounds = np.zeros((max_lev + 1, ncase, dim))
+    if mode == UNION:
+        bounds[:, :, dim - 1] = 1.0
     for a in range(n_assign):
         nlev = lev_n[a]
         kbase[0] = 0
@@ -323,15 +355,15 @@ def search(
                     break
             if not ok:
                 continue
+            if mode == MINKOWSKI:
+                for cc in range(ncase):
+                    wgt = weights[cc, c]
+                    for t in range(dim):
+                        bounds[level + 1, cc, t] = bounds[level, cc, t] + wgt * face_points[c, d - 1, j, t]
             k1 = k0 + d
             f1 = fbase[level]
             for r in range(nf):
-                nonzero = False
-                for t in range(dim):
-                    if funcs[c, d - 1, j, r, t] != 0.0:
-                        nonzero = True
-                        break
-                if nonzero:
+                if _nonzero(funcs, c, d - 1, j, r):
                     for t in range(dim):
                         fstack[f1, t] = funcs[c, d - 1, j, r, t]
                     f1 += 1
@@ -347,7 +379,8 @@ def search(
             if rest == 2 and lev_d[a, level + 1] == 1 and lev_d[a, level + 2] == 1:
                 _two_edges(
                     basis, k1, fstack, f1, dirs, funcs, counts, lengths, lev_c[a, level + 1], lev_c[a, level + 2],
-                    pre, edges, plane, u, vals, mode, points, weights, valid_rel, cand_rel, slack, best,
+                    pre, edges, plane, normals, cosines, u, vals, mode, points, weights, valid_rel, cand_rel,
+                    slack, best, bounds, level + 1, face_points,
                 )  # fmt: skip
                 continue
             if rest == 1 and lev_d[a, level + 1] == 2 and k1 == total - 2:
@@ -359,7 +392,7 @@ def search(
             if rest == 1 and lev_d[a, level + 1] == 1:
                 _last_edge(
                     basis, k1, fstack, f1, dirs, funcs, counts, lengths, lev_c[a, level + 1], u, vals,
-                    mode, points, weights, valid_rel, cand_rel, slack, best,
+                    mode, points, weights, valid_rel, cand_rel, slack, best, bounds, level + 1,
                 )  # fmt: skip
                 continue
             kbase[level + 1] = k1
@@ -368,10 +401,10 @@ def search(
             level += 1
 
 
-@kernel
+@leaf
 def _last_edge(
     basis, k1, fstack, f1, dirs, funcs, counts, lengths, c, u, vals,
-    mode, points, weights, valid_rel, cand_rel, slack, best,
+    mode, points, weights, valid_rel, cand_rel, slack, best, bounds, lb,
 ):  # fmt: skip
     """The last level (one edge of contact c) on the circle of the 2-D complement of basis[:k1]."""
     dim = basis.shape[1]
@@ -386,6 +419,17 @@ def _last_edge(
         arc = _clip(arc, a, b, slack)
         if arc[0] == _EMPTY:
             return
+    prunes = True
+    for cc in range(best.shape[0]):
+        a = b = 0.0
+        for t in range(dim):
+            a += bounds[lb, cc, t] * basis[k1, t]
+            b += bounds[lb, cc, t] * basis[k1 + 1, t]
+        if _arc_min(arc, a, b, slack) < best[cc]:
+            prunes = False
+            break
+    if prunes:
+        return
     for j in range(counts[c, 0]):
         y1 = y2 = 0.0
         for t in range(dim):
@@ -403,10 +447,10 @@ def _last_edge(
                 _offer(u, mode, points, weights, best, vals)
 
 
-@kernel
+@leaf
 def _two_edges(
-    basis, k, fstack, f1, dirs, funcs, counts, lengths, c1, c2, pre, edges, plane, u, vals,
-    mode, points, weights, valid_rel, cand_rel, slack, best,
+    basis, k, fstack, f1, dirs, funcs, counts, lengths, c1, c2, pre, edges, plane, normals, cosines, u, vals,
+    mode, points, weights, valid_rel, cand_rel, slack, best, bounds, lb, face_points,
 ):  # fmt: skip
     """The last two levels (an edge of c1, then one of c2) in the 3-D complement R of basis[:k].
 
@@ -425,6 +469,14 @@ def _two_edges(
             pre[r, s] = _dot_rows(fstack, r, basis, k + s)
     if _cone_empty(pre, f1, slack):
         return
+    ncase = best.shape[0]
+    g = pre[f1:]  # the value bound in R, per case, after the projected tests
+    for cc in range(ncase):
+        for s in range(3):
+            acc = 0.0
+            for t in range(dim):
+                acc += bounds[lb, cc, t] * basis[k + s, t]
+            g[cc, s] = acc
     n1, n2 = counts[c1, 0], counts[c2, 0]
     for j in range(n2):
         for s in range(3):
@@ -432,6 +484,8 @@ def _two_edges(
             for t in range(dim):
                 acc += dirs[c2, 0, j, 0, t] * basis[k + s, t]
             edges[j, s] = acc
+    m2 = n2 // 2
+    fan = mode == MINKOWSKI and _fan_normals(edges, m2, normals)
     for j1 in range(n1):
         x0 = x1 = x2 = 0.0
         for t in range(dim):
@@ -465,7 +519,36 @@ def _two_edges(
             r += 1
         if arc[0] == _EMPTY:
             continue
+        prunes = True
+        for cc in range(ncase):
+            wgt = weights[cc, c1]
+            g0, g1, g2 = g[cc, 0], g[cc, 1], g[cc, 2]
+            if mode == MINKOWSKI and wgt != 0.0:
+                for t in range(dim):
+                    e = wgt * face_points[c1, 0, j1, t]
+                    g0 += e * basis[k, t]
+                    g1 += e * basis[k + 1, t]
+                    g2 += e * basis[k + 2, t]
+            if _arc_min(arc, g0 * q0 + g1 * q1 + g2 * q2, g0 * p0 + g1 * p1 + g2 * p2, slack) < best[cc]:
+                prunes = False
+                break
+        if prunes:
+            continue
+        if fan:
+            for f in range(m2 + 1):
+                cosines[f] = (normals[f, 0] * x0 + normals[f, 1] * x1 + normals[f, 2] * x2) / xn
+        w0 = w1 = w2 = wn = 0.0
         for j2 in range(n2):
+            if fan:  # the second edge's arc must cross the first edge's circle, at w
+                ga, gb = _arc_faces(j2, m2)
+                b0, b1 = cosines[ga], cosines[gb]
+                if not _crosses(b0, b1, slack):
+                    continue
+                b0, b1 = abs(b0), abs(b1)
+                w0 = b1 * normals[ga, 0] + b0 * normals[gb, 0]
+                w1 = b1 * normals[ga, 1] + b0 * normals[gb, 1]
+                w2 = b1 * normals[ga, 2] + b0 * normals[gb, 2]
+                wn = b0 + b1
             y0, y1, y2 = edges[j2, 0], edges[j2, 1], edges[j2, 2]
             ya, yb = y0 * q0 + y1 * q1 + y2 * q2, y0 * p0 + y1 * p1 + y2 * p2
             plus, minus, z0, z1 = _perpendicular(arc, ya, yb, cand_rel * lengths[c2, 0, j2, 0], slack)
@@ -474,6 +557,8 @@ def _two_edges(
                     continue
                 s0, s1 = sign * z0, sign * z1
                 u0, u1, u2 = s0 * q0 + s1 * p0, s0 * q1 + s1 * p1, s0 * q2 + s1 * p2
+                if fan and u0 * w0 + u1 * w1 + u2 * w2 < -slack * wn:
+                    continue  # the crossing is at -u
                 ok = True
                 for r in range(f1):
                     if pre[r, 0] * u0 + pre[r, 1] * u1 + pre[r, 2] * u2 < -valid_rel:
@@ -487,7 +572,71 @@ def _two_edges(
                     _offer(u, mode, points, weights, best, vals)
 
 
+@leaf
+def _fan_normals(edges: np.ndarray, m: int, normals: np.ndarray) -> bool:
+    """normals[f] = the unit outward normals, in R, of the faces of a projected pyramid whose 2m
+    edges (apex edges a_j, then base edges) are the rows of ``edges``: side triangle
+    (0, a_f, a_f+1) for f < m, the base for f = m. False when the projection is (nearly) flat.
+
+    In force space the outward normals are F_f+1 x F_f and (F_1 - F_0) x (F_2 - F_0), and
+    det(F_0, F_1, F_2) > 0; a linear map M turns a normal n into M^-T n, which is
+    (M a) x (M b) / det M for n = a x b. So the normals here are the same cross products of the
+    projected edges, times the sign of det(a_0, a_1, a_2).
+    """
+    det = (
+        edges[0, 0] * (edges[1, 1] * edges[2, 2] - edges[1, 2] * edges[2, 1])
+        - edges[0, 1] * (edges[1, 0] * edges[2, 2] - edges[1, 2] * edges[2, 0])
+        + edges[0, 2] * (edges[1, 0] * edges[2, 1] - edges[1, 1] * edges[2, 0])
+    )
+    size = 1.0
+    for j in range(3):
+        size *= np.sqrt(edges[j, 0] ** 2 + edges[j, 1] ** 2 + edges[j, 2] ** 2)
+    if not abs(det) > _FLAT * size:
+        return False
+    orient = 1.0 if det > 0.0 else -1.0
+    for f in range(m + 1):
+        if f < m:
+            g = (f + 1) % m
+            x0, x1, x2 = edges[g, 0], edges[g, 1], edges[g, 2]
+            y0, y1, y2 = edges[f, 0], edges[f, 1], edges[f, 2]
+        else:
+            x0, x1, x2 = edges[1, 0] - edges[0, 0], edges[1, 1] - edges[0, 1], edges[1, 2] - edges[0, 2]
+            y0, y1, y2 = edges[2, 0] - edges[0, 0], edges[2, 1] - edges[0, 1], edges[2, 2] - edges[0, 2]
+        n0, n1, n2 = x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0
+        nn = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+        if not nn > 0.0:
+            return False
+        scale = orient / nn
+        normals[f, 0], normals[f, 1], normals[f, 2] = n0 * scale, n1 * scale, n2 * scale
+    return True
+
+
 @kernel
+def _arc_faces(j: int, m: int) -> tuple[int, int]:
+    """The two faces of pyramid edge j (apex edges j < m, then base edges) in ``_fan_normals``
+    order: the ends of the edge's arc in the normal fan."""
+    if j < m:
+        return (j - 1) % m, j
+    return j - m, m
+
+
+@kernel
+def _crosses(a0: float, a1: float, tol: float) -> bool:
+    """Whether the arc between two unit normals meets a great circle, from their cosines to its
+    pole: opposite signs, or either within ``tol`` of 0."""
+    return (a0 >= -tol and a1 <= tol) or (a0 <= tol and a1 >= -tol)
+
+
+@leaf
+def _nonzero(funcs: np.ndarray, c: int, dm1: int, j: int, r: int) -> bool:
+    """Whether test r of face option j (dimension dm1 + 1) of contact c is not padding."""
+    nonzero = False
+    for t in range(funcs.shape[4]):
+        nonzero |= funcs[c, dm1, j, r, t] != 0.0
+    return nonzero
+
+
+@leaf
 def _dot_rows(x: np.ndarray, i: int, y: np.ndarray, j: int) -> float:
     c = 0.0
     for t in range(x.shape[1]):
@@ -495,7 +644,7 @@ def _dot_rows(x: np.ndarray, i: int, y: np.ndarray, j: int) -> float:
     return c
 
 
-@kernel
+@leaf
 def _last_face(
     basis, k, fstack, f1, dirs, funcs, counts, lengths, c, u, vals,
     mode, points, weights, valid_rel, cand_rel, best,

@@ -16,19 +16,19 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from .jit import kernel
+from .jit import kernel, leaf
 
 Array = NDArray[np.float64]
 
 
-@kernel
+@leaf
 def _cross(a: Array, b: Array, out: Array) -> None:
     out[0] = a[1] * b[2] - a[2] * b[1]
     out[1] = a[2] * b[0] - a[0] * b[2]
     out[2] = a[0] * b[1] - a[1] * b[0]
 
 
-@kernel
+@leaf
 def _normalise(x: Array) -> None:
     x /= np.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
 
