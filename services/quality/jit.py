@@ -3,7 +3,8 @@
 No fastmath, so every result is IEEE arithmetic in the order written; the GIL is released, so the
 quality service's Zenoh callbacks keep running while a grasp is scored. Small helpers are plain
 kernels too: LLVM inlines them into their callers, and numba's own inlining (``inline="always"``)
-measured no faster while it made the first compile half as long again.
+measured slower while it made the first compile up to twice as long. Helpers that allocate
+nothing are ``leaf`` kernels, without reference counting (see ``leaf``).
 
 Compiled code is cached on first use, in a directory named after a hash of this package's sources
 and the numba version. numba checks only a function's own file, while a compiled caller also

@@ -15,6 +15,19 @@ products instead of a determinant per candidate. The prunings are all exact:
 * Before the last two edges, the tests chosen so far must leave some direction in that 3-D
   complement: a non-empty cone there has a boundary point on one of its test planes, so the cone
   is empty when every test plane's circle is cut away by the other tests (arcs as above).
+* Two contacts' wrench spaces always share a line (pure forces along the line through both
+  points), so when two contacts have 2-faces and the complement is a circle, their tests there
+  are exactly parallel. Opposite ones leave only the two directions orthogonal to both wrench
+  spaces, where both whole pyramids support u: those facets are found with a 3-face instead, so
+  such a half circle is empty (``_clip``, rounding-level tolerance ``_TIGHT``).
+* Value bound: for any points x_i of the C_i, h(u) >= u.(sum_i w_i x_i) for every unit u (each
+  support term is at least its value at one point, the others at least 0). With x_i a point of
+  each chosen face, a whole arc is dropped when that linear function stays at or above every
+  case's running minimum on it. For the union u = (u6, t) with t = u6.x for a chosen lifted
+  vertex, so the value h'(u6) / |u6| >= t, linear in u as well.
+* Minkowski, last two edges: the second pyramid's normal fan in the 3-D complement (its faces'
+  outward normals; the arc of an edge runs between the normals of its two faces). A second edge
+  can support u only if its arc meets the first edge's circle, and on the same side as u.
 
 Everything else is the plain definition, so the minimum equals that of the full candidate set.
 """
@@ -497,18 +510,12 @@ def _two_edges(
         if xn <= cand_rel * lengths[c1, 0, j1, 0]:
             continue  # the first edge lies in the span already chosen
         q0, q1, q2, p0, p1, p2 = _plane(x0 / xn, x1 / xn, x2 / xn)
-        arc = (_FULL, 0.0, 0.0, 0.0, 0.0)
-        r = 0
-        while r < f1 and arc[0] != _EMPTY:
-            g0, g1, g2 = pre[r, 0], pre[r, 1], pre[r, 2]
-            arc = _clip(arc, g0 * q0 + g1 * q1 + g2 * q2, g0 * p0 + g1 * p1 + g2 * p2, slack)
-            r += 1
-        if arc[0] == _EMPTY:
-            continue
-        # the first edge's own tests, on the plane's basis in R^D
+        # the first edge's own tests, on the plane's basis in R^D (they empty the arc far more
+        # often than the prefix's tests, which never do when the prefix has only two contacts)
         for t in range(dim):
             plane[0, t] = q0 * basis[k, t] + q1 * basis[k + 1, t] + q2 * basis[k + 2, t]
             plane[1, t] = p0 * basis[k, t] + p1 * basis[k + 1, t] + p2 * basis[k + 2, t]
+        arc = (_FULL, 0.0, 0.0, 0.0, 0.0)
         r = 0
         while r < nf and arc[0] != _EMPTY:
             g0 = g1 = 0.0
@@ -516,6 +523,11 @@ def _two_edges(
                 g0 += funcs[c1, 0, j1, r, t] * plane[0, t]
                 g1 += funcs[c1, 0, j1, r, t] * plane[1, t]
             arc = _clip(arc, g0, g1, slack)
+            r += 1
+        r = 0
+        while r < f1 and arc[0] != _EMPTY:
+            g0, g1, g2 = pre[r, 0], pre[r, 1], pre[r, 2]
+            arc = _clip(arc, g0 * q0 + g1 * q1 + g2 * q2, g0 * p0 + g1 * p1 + g2 * p2, slack)
             r += 1
         if arc[0] == _EMPTY:
             continue
