@@ -105,6 +105,12 @@ def main() -> int:
         f"pipeline: compute per set (form set, contacts, both hulls, both cases) "
         f"p50 {np.median(data[:, 2]) * 1e3:.2f} ms"
     )
+    stamps = np.sort(data[:, 1])
+    gaps = np.diff(stamps) * 1e3
+    missed = np.maximum(np.round(gaps) - 1, 0)  # force samples (1 ms apart) with no metrics
+    second = np.minimum((stamps[1:] - stamps[0]).astype(int), int(DURATION) - 1)
+    per_second = np.bincount(second, weights=missed, minlength=int(DURATION)).astype(int)
+    print(f"pipeline: force samples without metrics, by second of the run: {per_second.tolist()}")
     print(f"pipeline: quality service memory {rss_start:.0f} MiB at start, {rss_end:.0f} MiB after the run")
     counters = status["counters"]
     print(

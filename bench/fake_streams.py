@@ -42,6 +42,7 @@ def main() -> int:
         }
         time.sleep(0.5)
         start = time.monotonic()
+        wall_start = time.time()
         rng = np.random.default_rng(0)
         tick = 0
         while time.monotonic() - start < args.duration:
@@ -55,7 +56,10 @@ def main() -> int:
             if tick % 8 == 0:
                 pubs["tracker/pose"].put(Pose(now, tick, [0.36, -0.05, 0.24], [1.0, 0.0, 0.0, 0.0]).encode())
             noisy = {f: list(np.asarray(v) + rng.normal(0, 0.02, 3)) for f, v in FORCES.items()}
-            pubs["tactile/forces"].put(Forces(time.time(), tick, noisy).encode())
+            # stamped with the capture time, as the tactile driver does (a late read is back-dated
+            # by the sample period), so samples sent late after a stall stay 1 ms apart
+            captured = min(wall_start + tick * 0.001, time.time())
+            pubs["tactile/forces"].put(Forces(captured, tick, noisy).encode())
             tick += 1
     return 0
 
