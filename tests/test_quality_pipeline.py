@@ -15,7 +15,7 @@ from services.quality.config import build_config
 from services.quality.contacts import ContactModel, contacts, invert, pose_matrix
 from services.quality.history import MetricsRing, parse_history_parameters
 from services.quality.params import QualityParams
-from services.quality.service import next_sample
+from services.quality.service import next_sample, next_slot, slot_delay
 
 Q = np.deg2rad([-5, 26, 58, 51, 5, 27, 59, 51, 0, 0, 10, 10, 77, 10, 68, 11])
 
@@ -174,3 +174,22 @@ def test_waiting_samples_are_scored_in_order_at_the_full_rate_and_newest_below_i
     slow = queue()
     newest, coalesced = next_sample(slow, 0.01)  # max_rate 100 Hz, forces at 1 kHz
     assert newest is not None and newest.seq == 4 and coalesced == 4 and not slow
+
+
+def test_the_rate_never_holds_a_sample_back_at_the_full_rate_and_bounds_a_flood() -> None:
+    interval, queue = 0.001, 4
+    # samples every interval, the slots' phase lagging their arrival by 0.9 interval
+    next_time, waited = 0.0009, 0
+    for k in range(1000):
+        now = k * interval
+        waited += slot_delay(next_time, now, interval) > 0.0
+        next_time = next_slot(next_time, now, interval, queue)
+    assert waited == 0
+    # a flood (a sample every tenth of an interval, taken whenever allowed): one set per interval
+    next_time, taken = 0.0, 0
+    for k in range(10000):
+        now = k * interval / 10
+        if slot_delay(next_time, now, interval) <= 0.0:
+            taken += 1
+            next_time = next_slot(next_time, now, interval, queue)
+    assert 1000 <= taken <= 1000 + queue + 2

@@ -78,6 +78,21 @@ def next_sample(pending: deque[Forces], interval: float) -> tuple[Forces | None,
     return (pending.popleft() if pending else None), coalesced
 
 
+def slot_delay(next_time: float, now: float, interval: float) -> float:
+    """How long until the rate (one set per ``interval`` on average) allows the next set; <= 0: now.
+
+    A sample may take its slot up to one interval early, so at the full force rate none waits for
+    a slot whose phase lags the samples' arrival.
+    """
+    return next_time - interval - now
+
+
+def next_slot(next_time: float, now: float, interval: float, queue: int) -> float:
+    """The slot after one taken at ``now``: one per interval, with credit for up to ``queue`` sets
+    to catch up after a stall."""
+    return max(next_time, now - queue * interval) + interval
+
+
 class QualityPipeline:
     """Subscriptions feed buffers; one worker thread forms sets, scores them and publishes."""
 
@@ -323,7 +338,7 @@ class QualityPipeline:
         interval = 1.0 / self.config.max_rate
         with self._lock:
             now = time.monotonic()
-            delay = self._next_time - now
+            delay = slot_delay(self._next_time, now, interval)
             if delay <= 0.0:
                 forces, coalesced = next_sample(self._pending, interval)
                 if coalesced:
@@ -331,8 +346,7 @@ class QualityPipeline:
                 if not self._pending:
                     self._wake.clear()
                 if forces is not None:
-                    # a slot per interval on average, with credit for catching up after a stall
-                    self._next_time = max(self._next_time, now - self.config.queue * interval) + interval
+                    self._next_time = next_slot(self._next_time, now, interval, self.config.queue)
                 return forces
         self.svc.wait(delay)
         return None
