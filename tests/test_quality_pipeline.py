@@ -15,7 +15,7 @@ from services.quality.config import build_config
 from services.quality.contacts import ContactModel, contacts, invert, pose_matrix
 from services.quality.history import MetricsRing, parse_history_parameters
 from services.quality.params import QualityParams
-from services.quality.service import next_sample, next_slot, slot_delay
+from services.quality.service import next_sample, next_slot
 
 Q = np.deg2rad([-5, 26, 58, 51, 5, 27, 59, 51, 0, 0, 10, 10, 77, 10, 68, 11])
 
@@ -176,20 +176,49 @@ def test_waiting_samples_are_scored_in_order_at_the_full_rate_and_newest_below_i
     assert newest is not None and newest.seq == 4 and coalesced == 4 and not slow
 
 
-def test_the_rate_never_holds_a_sample_back_at_the_full_rate_and_bounds_a_flood() -> None:
-    interval, queue = 0.001, 4
-    # samples every interval, the slots' phase lagging their arrival by 0.9 interval
-    next_time, waited = 0.0009, 0
-    for k in range(1000):
-        now = k * interval
-        waited += slot_delay(next_time, now, interval) > 0.0
+def run_worker(arrivals: list[float], stamps: list[float], interval: float, queue: int, compute: list[float]):
+    """Simulate the worker on arrival times and stamps with the service's own rules (a queue of
+    ``queue``, next_sample, next_slot) and per-sample compute times: each sample's
+    wait from arrival to being scored, None when it was not scored."""
+    waits: list[float | None] = [None] * len(arrivals)
+    pending: deque[Forces] = deque(maxlen=queue)
+    next_time, now, k = 0.0, 0.0, 0
+    while k < len(arrivals) or pending:
+        while k < len(arrivals) and arrivals[k] <= now:
+            pending.append(Forces(stamps[k], k, {}))
+            k += 1
+        if not pending:
+            now = arrivals[k]
+            continue
+        delay = next_time - now
+        if delay > 0.0:
+            now = min(now + delay, arrivals[k]) if k < len(arrivals) else now + delay
+            continue
+        sample, _ = next_sample(pending, interval)
+        assert sample is not None
+        waits[sample.seq] = now - arrivals[sample.seq]
         next_time = next_slot(next_time, now, interval, queue)
-    assert waited == 0
-    # a flood (a sample every tenth of an interval, taken whenever allowed): one set per interval
-    next_time, taken = 0.0, 0
-    for k in range(10000):
-        now = k * interval / 10
-        if slot_delay(next_time, now, interval) <= 0.0:
-            taken += 1
-            next_time = next_slot(next_time, now, interval, queue)
-    assert 1000 <= taken <= 1000 + queue + 2
+        now += compute[sample.seq]
+    return waits
+
+
+def test_the_rate_drains_a_backlog_and_holds_no_sample_back_at_the_full_rate() -> None:
+    interval = 0.001
+    stamps = [k * interval for k in range(400)]
+    arrivals = [s + 0.0003 for s in stamps]
+    compute = [0.0004] * 400
+    compute[100] = 0.0035  # one slow set: the worker falls 3 samples behind, with no idle time after
+    waits = run_worker(arrivals, stamps, interval, queue=4, compute=compute)
+    assert all(w is not None for w in waits)  # every sample is scored
+    assert max(w for w in waits[120:] if w is not None) < 1e-9  # and the backlog is gone
+    assert max(w for w in waits if w is not None) < 0.004
+
+
+def test_the_rate_keeps_its_maximum_below_the_force_rate() -> None:
+    interval = 0.01  # max_rate 100 Hz, forces at 1 kHz
+    stamps = [k * 0.001 for k in range(5000)]
+    waits = run_worker([s + 0.0003 for s in stamps], stamps, interval, queue=4, compute=[0.0004] * 5000)
+    taken = [k for k, w in enumerate(waits) if w is not None]
+    assert 495 <= len(taken) <= 505
+    # after the first few (credit for the idle start: up to a queue of sets at once), one per interval
+    assert min(np.diff([stamps[k] for k in taken[6:]])) >= interval * 0.999

@@ -78,15 +78,6 @@ def next_sample(pending: deque[Forces], interval: float) -> tuple[Forces | None,
     return (pending.popleft() if pending else None), coalesced
 
 
-def slot_delay(next_time: float, now: float, interval: float) -> float:
-    """How long until the rate (one set per ``interval`` on average) allows the next set; <= 0: now.
-
-    A sample may take its slot up to one interval early, so at the full force rate none waits for
-    a slot whose phase lags the samples' arrival.
-    """
-    return next_time - interval - now
-
-
 def next_slot(next_time: float, now: float, interval: float, queue: int) -> float:
     """The slot after one taken at ``now``: one per interval, with credit for up to ``queue`` sets
     to catch up after a stall."""
@@ -338,7 +329,7 @@ class QualityPipeline:
         interval = 1.0 / self.config.max_rate
         with self._lock:
             now = time.monotonic()
-            delay = slot_delay(self._next_time, now, interval)
+            delay = self._next_time - now
             if delay <= 0.0:
                 forces, coalesced = next_sample(self._pending, interval)
                 if coalesced:
