@@ -341,7 +341,7 @@ def search(
     u = np.zeros(dim)
     vals = np.zeros(ncase)
     # value bound: a lower bound of every candidate's value is linear in u on each level's
-    # directions, u.bounds[level, case] (see _arc_prunes)
+    # directions, u.bounds[level, case] (see the module doc)
     bounds = np.zeros((max_lev + 1, ncase, dim))
     if mode == UNION:
         bounds[:, :, dim - 1] = 1.0
