@@ -14,12 +14,15 @@ products instead of a determinant per candidate. The prunings are all exact:
   complement of the others, so each plane (or normal) costs a few flops.
 * Before the last two edges, the tests chosen so far must leave some direction in that 3-D
   complement: a non-empty cone there has a boundary point on one of its test planes, so the cone
-  is empty when every test plane's circle is cut away by the other tests (arcs as above).
+  is empty when every test plane's circle is cut away by the other tests (arcs as above). For the
+  union this test measured slower than none, so it runs for the Minkowski sum only.
 * Two contacts' wrench spaces always share a line (pure forces along the line through both
-  points), so when two contacts have 2-faces and the complement is a circle, their tests there
-  are exactly parallel. Opposite ones leave only the two directions orthogonal to both wrench
-  spaces, where both whole pyramids support u: those facets are found with a 3-face instead, so
-  such a half circle is empty (``_clip``, rounding-level tolerance ``_TIGHT``).
+  points), so together they span 5 dimensions only. The direction nu normal to both is orthogonal
+  to their chosen faces and passes all their tests with equality, and both whole pyramids support
+  it: a facet with normal nu is also a candidate with a 3-face. So where the tests of two contacts
+  leave nothing but +-nu, nothing is left to search: on a circle their tests are then exactly
+  opposite, and ``_clip`` empties such a half circle (rounding-level tolerance ``_TIGHT``), which
+  also lets the cone test above drop the two-contact prefixes whose cone is only +-nu.
 * Value bound: for any points x_i of the C_i, h(u) >= u.(sum_i w_i x_i) for every unit u (each
   support term is at least its value at one point, the others at least 0). With x_i a point of
   each chosen face, a whole arc is dropped when that linear function stays at or above every
@@ -480,7 +483,7 @@ def _two_edges(
     for r in range(f1):
         for s in range(3):
             pre[r, s] = _dot_rows(fstack, r, basis, k + s)
-    if _cone_empty(pre, f1, slack):
+    if mode == MINKOWSKI and _cone_empty(pre, f1, slack):  # (for the union it costs more than it saves)
         return
     ncase = best.shape[0]
     g = pre[f1:]  # the value bound in R, per case, after the projected tests
