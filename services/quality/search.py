@@ -472,9 +472,10 @@ def _two_edges(
 
     The tests so far are projected into R once (``pre``); an empty cone there ends the call.
     Each first edge then leaves a plane of R (its circle and arc as in :func:`_last_edge`, cut by
-    ``pre`` first, then by the edge's own tests) and each second edge a perpendicular on it.
-    Tests on u = R^T u3 equal the projected tests on u3; the second edge's own tests are checked
-    on u itself, only for the few perpendiculars that reach them.
+    the edge's own tests first, then by ``pre``), the value bound may drop the arc, and each
+    second edge gives a perpendicular on it, after the normal fan's filter (Minkowski). Tests on
+    u = R^T u3 equal the projected tests on u3; the edges' own tests are checked on u itself,
+    only for the few perpendiculars that reach them.
     """
     dim = basis.shape[1]
     nf = funcs.shape[3]
@@ -513,8 +514,8 @@ def _two_edges(
         if xn <= cand_rel * lengths[c1, 0, j1, 0]:
             continue  # the first edge lies in the span already chosen
         q0, q1, q2, p0, p1, p2 = _plane(x0 / xn, x1 / xn, x2 / xn)
-        # the first edge's own tests, on the plane's basis in R^D (they empty the arc far more
-        # often than the prefix's tests, which never do when the prefix has only two contacts)
+        # the first edge's own tests, on the plane's basis in R^D, before the prefix's: they empty
+        # the arc far more often (a two-contact prefix never does: its cone holds +-nu, see above)
         for t in range(dim):
             plane[0, t] = q0 * basis[k, t] + q1 * basis[k + 1, t] + q2 * basis[k + 2, t]
             plane[1, t] = p0 * basis[k, t] + p1 * basis[k + 1, t] + p2 * basis[k + 2, t]
