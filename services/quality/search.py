@@ -515,7 +515,7 @@ def _two_edges(
             continue  # the first edge lies in the span already chosen
         q0, q1, q2, p0, p1, p2 = _plane(x0 / xn, x1 / xn, x2 / xn)
         # the first edge's own tests, on the plane's basis in R^D, before the prefix's: they empty
-        # the arc far more often (a two-contact prefix never does: its cone holds +-nu, see above)
+        # the arc far more often (a two-contact prefix never does: its cone holds +-nu, module doc)
         for t in range(dim):
             plane[0, t] = q0 * basis[k, t] + q1 * basis[k + 1, t] + q2 * basis[k + 2, t]
             plane[1, t] = p0 * basis[k, t] + p1 * basis[k + 1, t] + p2 * basis[k + 2, t]
