@@ -177,9 +177,13 @@ def test_backlog_is_reported_and_skipped_to_the_newest_frame() -> None:
         sample_where(driver, lambda s: True)
         sim.inject_backlog(200)
         wait_for(lambda: driver.drops["behind"] >= 100, timeout=3)
-        burst = driver.read_all(timeout=0.2)
-        assert len(burst) < 100  # the burst was not delivered frame by frame
-        assert max(s.counter for s in burst) >= 200 * 100  # ... but its newest frame was
+        # the pty passes the 200 frames in several chunks: read until the last one is through
+        burst: list[Sample] = []
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline and max((s.counter for s in burst), default=0) < 200 * 100:
+            burst += driver.read_all(timeout=0.1)
+        assert max(s.counter for s in burst) >= 200 * 100  # the burst's newest frame was delivered
+        assert len(burst) < 100  # ... but not the burst frame by frame
 
 
 def test_consumer_that_lags_gets_the_newest_samples() -> None:
