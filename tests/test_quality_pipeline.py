@@ -176,7 +176,9 @@ def test_waiting_samples_are_scored_in_order_at_the_full_rate_and_newest_below_i
     assert newest is not None and newest.seq == 4 and coalesced == 4 and not slow
 
 
-def run_worker(arrivals: list[float], stamps: list[float], interval: float, queue: int, compute: list[float]):
+def run_worker(
+    arrivals: list[float], stamps: list[float], interval: float, queue: int, compute: list[float]
+) -> list[float | None]:
     """Simulate the worker on arrival times and stamps with the service's own rules (a queue of
     ``queue``, next_sample, next_slot) and per-sample compute times: each sample's
     wait from arrival to being scored, None when it was not scored."""
