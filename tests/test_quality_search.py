@@ -94,3 +94,28 @@ def test_fan_normals_refuse_a_flat_projection() -> None:
     flat[:, 2] = 0.5 * flat[:, 0] - flat[:, 1]  # every edge in one plane
     assert not search._fan_normals(flat, 6, np.zeros((13, 3)))
     assert not search._fan_normals(projected_pyramid(rng, 6, 0.0), 6, np.zeros((13, 3)))  # mu = 0
+
+
+@pytest.mark.parametrize(("m", "seed"), [(m, seed) for m in (3, 5, 8) for seed in range(4)])
+def test_fan_arc_is_where_the_edge_supports_the_projected_pyramid(m: int, seed: int) -> None:
+    rng = np.random.default_rng(50 + seed)
+    edges = projected_pyramid(rng, m, 0.5)
+    normals = np.zeros((2 * m + 1, 3))
+    assert search._fan_normals(edges, m, normals)
+    vertices = np.concatenate([np.zeros((1, 3)), edges[:m]])
+    ends = [(0, j + 1) for j in range(m)] + [(j + 1, (j + 1) % m + 1) for j in range(m)]
+    for j, (a, b) in enumerate(ends):
+        x = edges[j] / np.linalg.norm(edges[j])
+        q = np.cross(x, [1.0, 0.0, 0.0] if abs(x[0]) < 0.9 else [0.0, 1.0, 0.0])
+        q /= np.linalg.norm(q)
+        p = np.cross(x, q)
+        arc = search._fan_arc(normals, j, m, *q, *p)
+        assert arc[0] == 1  # an arc
+        for z in angles(720):
+            u = z[0] * q + z[1] * p
+            heights = vertices @ u
+            gap = heights.max() - max(heights[a], heights[b])
+            if gap > 1e-3:
+                assert not on_arc(arc, z, 0.0)  # the edge does not support u
+            elif np.sort(heights)[-3] < heights.max() - 1e-3:
+                assert on_arc(arc, z, 0.0)  # it does, clear of the arc's ends

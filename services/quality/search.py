@@ -28,9 +28,12 @@ products instead of a determinant per candidate. The prunings are all exact:
   each chosen face, a whole arc is dropped when that linear function stays at or above every
   case's running minimum on it. For the union u = (u6, t) with t = u6.x for a chosen lifted
   vertex, so the value h'(u6) / |u6| >= t, linear in u as well.
-* Minkowski, last two edges: the second pyramid's normal fan in the 3-D complement (its faces'
-  outward normals; the arc of an edge runs between the normals of its two faces). A second edge
-  can support u only if its arc meets the first edge's circle, and on the same side as u.
+* Minkowski, last two edges: both pyramids' normal fans in the 3-D complement (their faces'
+  outward normals; an edge supports u exactly on its arc, between the normals of its two faces).
+  The first edge's arc is taken from the fan instead of clipping its circle with its tests; a
+  second edge can support u only if its arc meets the first edge's circle, on the side of u.
+  Every facet normal lies on these exact arcs (the candidates are then checked against the arcs
+  with the angular slack, and in full), so the fan only skips directions that are no facets.
 
 Everything else is the plain definition, so the minimum equals that of the full candidate set.
 """
@@ -44,8 +47,8 @@ from .jit import kernel, leaf
 MINKOWSKI = 0
 UNION = 1
 #: projected tests shorter than this are not used for the arc (only by the full tests); the arc's
-#: angular slack must then be at least valid_rel / _WEAK so that the arc never drops a candidate
-#: that the full tests would keep
+#: angular slack must then be at least valid_rel / _WEAK so that a clipped arc never drops a
+#: candidate that the full tests would keep (a fan's arc, see the module doc, has exact ends)
 _WEAK = 1e-3
 #: angular slack of the arc (rad), >= VALID_REL / _WEAK with a margin
 SLACK = 2e-4
@@ -334,9 +337,9 @@ def search(
                         acc += dirs[c, d, j, r, t] ** 2
                     lengths[c, d, j, r] = np.sqrt(acc)
     pre = np.zeros((fstack.shape[0] + ncase, 3))  # scratch of _two_edges: tests and bounds projected
-    edges = np.zeros((width, 3))
+    edges = np.zeros((2, width, 3))  # scratch of _two_edges: both pyramids' edges and normal fans
     plane = np.zeros((2, dim))
-    normals = np.zeros((width + 1, 3))  # scratch of _two_edges: the second pyramid's normal fan
+    normals = np.zeros((2, width + 1, 3))
     cosines = np.zeros(width + 1)
     kbase = np.zeros(max_lev + 1, np.int64)
     fbase = np.zeros(max_lev + 1, np.int64)
@@ -495,39 +498,40 @@ def _two_edges(
                 acc += bounds[lb, cc, t] * basis[k + s, t]
             g[cc, s] = acc
     n1, n2 = counts[c1, 0], counts[c2, 0]
-    for j in range(n2):
-        for s in range(3):
-            acc = 0.0
-            for t in range(dim):
-                acc += dirs[c2, 0, j, 0, t] * basis[k + s, t]
-            edges[j, s] = acc
-    m2 = n2 // 2
-    fan = mode == MINKOWSKI and _fan_normals(edges, m2, normals)
+    for side in range(2):
+        for j in range(n2 if side else n1):
+            for s in range(3):
+                acc = 0.0
+                for t in range(dim):
+                    acc += dirs[c2 if side else c1, 0, j, 0, t] * basis[k + s, t]
+                edges[side, j, s] = acc
+    m1, m2 = n1 // 2, n2 // 2
+    fan1 = mode == MINKOWSKI and _fan_normals(edges[0], m1, normals[0])
+    fan = mode == MINKOWSKI and _fan_normals(edges[1], m2, normals[1])
     for j1 in range(n1):
-        x0 = x1 = x2 = 0.0
-        for t in range(dim):
-            e = dirs[c1, 0, j1, 0, t]
-            x0 += e * basis[k, t]
-            x1 += e * basis[k + 1, t]
-            x2 += e * basis[k + 2, t]
+        x0, x1, x2 = edges[0, j1, 0], edges[0, j1, 1], edges[0, j1, 2]
         xn = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
         if xn <= cand_rel * lengths[c1, 0, j1, 0]:
             continue  # the first edge lies in the span already chosen
         q0, q1, q2, p0, p1, p2 = _plane(x0 / xn, x1 / xn, x2 / xn)
-        # the first edge's own tests, on the plane's basis in R^D, before the prefix's: they empty
-        # the arc far more often (a two-contact prefix never does: its cone holds +-nu, module doc)
-        for t in range(dim):
-            plane[0, t] = q0 * basis[k, t] + q1 * basis[k + 1, t] + q2 * basis[k + 2, t]
-            plane[1, t] = p0 * basis[k, t] + p1 * basis[k + 1, t] + p2 * basis[k + 2, t]
+        # the first edge's own tests before the prefix's: they empty the arc far more often (a
+        # two-contact prefix never does: its cone holds +-nu, module doc). With the normal fan
+        # they are its arc, between the normals of the edge's two faces.
         arc = (_FULL, 0.0, 0.0, 0.0, 0.0)
-        r = 0
-        while r < nf and arc[0] != _EMPTY:
-            g0 = g1 = 0.0
+        if fan1:
+            arc = _fan_arc(normals[0], j1, m1, q0, q1, q2, p0, p1, p2)
+        if arc[0] == _FULL:
             for t in range(dim):
-                g0 += funcs[c1, 0, j1, r, t] * plane[0, t]
-                g1 += funcs[c1, 0, j1, r, t] * plane[1, t]
-            arc = _clip(arc, g0, g1, slack)
-            r += 1
+                plane[0, t] = q0 * basis[k, t] + q1 * basis[k + 1, t] + q2 * basis[k + 2, t]
+                plane[1, t] = p0 * basis[k, t] + p1 * basis[k + 1, t] + p2 * basis[k + 2, t]
+            r = 0
+            while r < nf and arc[0] != _EMPTY:
+                g0 = g1 = 0.0
+                for t in range(dim):
+                    g0 += funcs[c1, 0, j1, r, t] * plane[0, t]
+                    g1 += funcs[c1, 0, j1, r, t] * plane[1, t]
+                arc = _clip(arc, g0, g1, slack)
+                r += 1
         r = 0
         while r < f1 and arc[0] != _EMPTY:
             g0, g1, g2 = pre[r, 0], pre[r, 1], pre[r, 2]
@@ -552,7 +556,7 @@ def _two_edges(
             continue
         if fan:
             for f in range(m2 + 1):
-                cosines[f] = (normals[f, 0] * x0 + normals[f, 1] * x1 + normals[f, 2] * x2) / xn
+                cosines[f] = (normals[1, f, 0] * x0 + normals[1, f, 1] * x1 + normals[1, f, 2] * x2) / xn
         w0 = w1 = w2 = wn = 0.0
         for j2 in range(n2):
             if fan:  # the second edge's arc must cross the first edge's circle, at w
@@ -561,11 +565,11 @@ def _two_edges(
                 if not _crosses(b0, b1, slack):
                     continue
                 b0, b1 = abs(b0), abs(b1)
-                w0 = b1 * normals[ga, 0] + b0 * normals[gb, 0]
-                w1 = b1 * normals[ga, 1] + b0 * normals[gb, 1]
-                w2 = b1 * normals[ga, 2] + b0 * normals[gb, 2]
+                w0 = b1 * normals[1, ga, 0] + b0 * normals[1, gb, 0]
+                w1 = b1 * normals[1, ga, 1] + b0 * normals[1, gb, 1]
+                w2 = b1 * normals[1, ga, 2] + b0 * normals[1, gb, 2]
                 wn = b0 + b1
-            y0, y1, y2 = edges[j2, 0], edges[j2, 1], edges[j2, 2]
+            y0, y1, y2 = edges[1, j2, 0], edges[1, j2, 1], edges[1, j2, 2]
             ya, yb = y0 * q0 + y1 * q1 + y2 * q2, y0 * p0 + y1 * p1 + y2 * p2
             plus, minus, z0, z1 = _perpendicular(arc, ya, yb, cand_rel * lengths[c2, 0, j2, 0], slack)
             for sign in (1.0, -1.0):
@@ -625,6 +629,24 @@ def _fan_normals(edges: np.ndarray, m: int, normals: np.ndarray) -> bool:
         scale = orient / nn
         normals[f, 0], normals[f, 1], normals[f, 2] = n0 * scale, n1 * scale, n2 * scale
     return True
+
+
+@leaf
+def _fan_arc(normals, j, m, q0, q1, q2, p0, p1, p2) -> tuple[int, float, float, float, float]:
+    """The arc of pyramid edge j in its normal fan, on the plane with basis (q, p) orthogonal to
+    the edge: from the normal of one of its faces to the other, counter-clockwise. _FULL (the
+    caller clips with the edge's tests instead) when the two normals are (nearly) parallel."""
+    fa, fb = _arc_faces(j, m)
+    a0 = normals[fa, 0] * q0 + normals[fa, 1] * q1 + normals[fa, 2] * q2
+    a1 = normals[fa, 0] * p0 + normals[fa, 1] * p1 + normals[fa, 2] * p2
+    b0 = normals[fb, 0] * q0 + normals[fb, 1] * q1 + normals[fb, 2] * q2
+    b1 = normals[fb, 0] * p0 + normals[fb, 1] * p1 + normals[fb, 2] * p2
+    turn = a0 * b1 - a1 * b0
+    if abs(turn) <= _WEAK:
+        return _FULL, 0.0, 0.0, 0.0, 0.0
+    if turn > 0.0:
+        return _ARC, a0, a1, b0, b1
+    return _ARC, b0, b1, a0, a1
 
 
 @kernel
