@@ -311,8 +311,8 @@ def search(
     lev_n,  # (A,) levels of each assignment
     extra,  # (E, D) tests every candidate must pass
     mode,  # MINKOWSKI or UNION
-    points,  # see _value
-    weights,  # see _value
+    points,  # see _offer
+    weights,  # see _offer
     valid_rel,
     cand_rel,
     slack,

@@ -95,9 +95,9 @@ def wrenches_of(maps: Array, forces: Array) -> Array:
     out = np.zeros((n, m, 6))
     for i in range(n):
         for j in range(m):
+            f0, f1, f2 = forces[i, j, 0], forces[i, j, 1], forces[i, j, 2]
             for d in range(6):
-                f = forces[i, j]
-                out[i, j, d] = maps[i, d, 0] * f[0] + maps[i, d, 1] * f[1] + maps[i, d, 2] * f[2]
+                out[i, j, d] = maps[i, d, 0] * f0 + maps[i, d, 1] * f1 + maps[i, d, 2] * f2
     return out
 
 
