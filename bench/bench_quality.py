@@ -1,8 +1,10 @@
-"""Quality core speed: exact facet-candidate method vs the paper's enumeration + Qhull, one core.
+"""Quality core speed: the expanding hull vs the facet-candidate search vs the paper's enumeration.
 
-Both models (Q_LRW, Q'_LRW) and both cases (unit, measured) per call, medians over repetitions.
-Enumeration of 5 contacts with m = 8 means Qhull on 59,049 points in 6-D (minutes): by default the
-5-contact row checks agreement on m = 4 and times enumeration only with --full.
+Both models (Q_LRW, Q'_LRW) and both cases (unit, measured) per call, medians over repetitions, one
+core. The search (``method="search"``, the exact method the hull falls back to) runs in the same
+process as a second baseline. Enumeration of 5 contacts with m = 8 means Qhull on 59,049 points in
+6-D (minutes): by default the 5-contact row checks agreement with enumeration on m = 4 (and with the
+search on m = 8) and times enumeration only with --full.
 Run: .venv/bin/python bench/bench_quality.py [--full] [--reps N]
 """
 
@@ -50,8 +52,8 @@ def grasp(rng: np.random.Generator, n: int):
             return p, axes, mags, ref
 
 
-def fast(p, axes, mags, ref, m):
-    out = grasp_quality(p, axes, 0.5, m, rho=10.0, reference=ref, magnitudes=mags)
+def fast(p, axes, mags, ref, m, method="hull"):
+    out = grasp_quality(p, axes, 0.5, m, rho=10.0, reference=ref, magnitudes=mags, method=method)
     assert out.measured is not None
     return [out.unit.q_lrw, out.unit.q_lrw_sum, out.measured.q_lrw, out.measured.q_lrw_sum]
 
@@ -59,6 +61,10 @@ def fast(p, axes, mags, ref, m):
 def slow(p, axes, mags, ref, m):
     w = primitive_wrenches(wrench_maps(p, ref, 10.0), pyramid_forces(pyramid_frames(axes), 0.5, m))
     return [*enumerated_quality(w), *enumerated_quality(w * mags[:, None, None])]
+
+
+def relative_diffs(got, want):
+    return [abs(a - b) / max(abs(b), 1e-300) for a, b in zip(got, want, strict=True)]
 
 
 def median_ms(fn, reps: int) -> float:
@@ -80,24 +86,30 @@ def main() -> int:
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     rng = np.random.default_rng(2024)
     print("quality core vs enumeration (both models, both cases per call; rho = 10/m, mu = 0.5)")
-    header = f"{'case':<22}{'fast ms':>9}{'target':>8}{'enum ms':>11}{'ratio':>9}{'max rel diff':>14}"
+    header = (
+        f"{'case':<22}{'hull ms':>9}{'target':>8}{'search ms':>11}{'ratio':>7}{'enum ms':>11}{'ratio':>9}"
+        f"{'max rel diff':>14}"
+    )
     print(header)
     worst = 0.0
     ok = True
     for n, m in ((3, 6), (4, 8), (5, 8)):
-        fast_ms, enum_ms, diffs = [], [], []
+        fast_ms, search_ms, enum_ms, diffs = [], [], [], []
         for _ in range(args.grasps):
             p, axes, mags, ref = grasp(rng, n)
-            fast(p, axes, mags, ref, m)  # warm up
+            searched = fast(p, axes, mags, ref, m, "search")  # (also the warm-up)
+            diffs += relative_diffs(fast(p, axes, mags, ref, m), searched)
             fast_ms.append(median_ms(lambda: fast(p, axes, mags, ref, m), args.reps))  # noqa: B023
+            search_ms.append(median_ms(lambda: fast(p, axes, mags, ref, m, "search"), max(3, args.reps // 4)))  # noqa: B023
             check_m = m if (n < 5 or args.full) else 4
             t0 = time.perf_counter()
             ref_vals = slow(p, axes, mags, ref, check_m)
             if check_m == m:
                 enum_ms.append(1e3 * (time.perf_counter() - t0))
             got = fast(p, axes, mags, ref, check_m)
-            diffs += [abs(a - b) / max(abs(b), 1e-300) for a, b in zip(got, ref_vals, strict=True)]
+            diffs += relative_diffs(got, ref_vals)
         f = statistics.median(fast_ms)
+        sr = statistics.median(search_ms)
         d = max(diffs)
         worst = max(worst, d)
         target = TARGET_MS[n]
@@ -108,8 +120,9 @@ def main() -> int:
         else:
             enum_col, ratio_col = f"{'(m=4 chk)':>11}", f"{'-':>9}"
         name = f"{n} contacts, m = {m}"
-        print(f"{name:<22}{f:9.2f}{target:8.1f}{enum_col}{ratio_col}{d:14.1e}")
-    print(f"max relative difference {worst:.1e} (required <= 1e-9): {'ok' if worst <= 1e-9 else 'FAIL'}")
+        print(f"{name:<22}{f:9.2f}{target:8.1f}{sr:11.2f}{sr / f:6.1f}x{enum_col}{ratio_col}{d:14.1e}")
+    print(f"max relative difference {worst:.1e} (required <= 1e-9, to enumeration and to the search): ", end="")
+    print("ok" if worst <= 1e-9 else "FAIL")
     print(f"speed targets: {'met' if ok else 'NOT met'}")
     return 0 if worst <= 1e-9 else 1
 

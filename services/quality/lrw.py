@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import search
+from . import hull, search
 from .faces import assignments, minkowski_faces, union_faces
 from .jit import kernel
 from .tolerances import CANDIDATE_REL, FORCE_CLOSURE_REL, RANK_REL, VALID_REL
@@ -121,13 +121,34 @@ def _union_case(union, wrenches: Array, scales: Array) -> float:
 
 
 @kernel
-def _core(positions, axes, tangents, mu, m, rho, reference, weights):
+def _union_points(wrenches: Array, scales: Array) -> Array:
+    """The union GWS as a single summand for ``hull.expand``: s_i w_ij of every contact with
+    s_i > 0, shape (1, k m, 6)."""
+    n, m = wrenches.shape[0], wrenches.shape[1]
+    k = 0
+    for i in range(n):
+        k += scales[i] > 0.0
+    out = np.zeros((1, k * m, 6))
+    a = 0
+    for i in range(n):
+        if scales[i] > 0.0:
+            for j in range(m):
+                for d in range(6):
+                    out[0, a, d] = scales[i] * wrenches[i, j, d]
+                a += 1
+    return out
+
+
+@kernel
+def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points):
     """Q_LRW, Q'_LRW and force closure of every case (rows of weights (C, n), s_i >= 0).
 
     Force closure (origin strictly inside) is the same set-wise condition for both models: the
     primitives of the contacts in the case span R^6 and min h > ``FORCE_CLOSURE_REL`` * scale, the
     scale being the largest weight times the largest primitive wrench norm. A case that is not
-    force closure gets 0 for both values.
+    force closure gets 0 for both values. Each value comes from the expanding hull (``hull.py``,
+    at most ``max_points`` points; 0: not used) unless one of its checks fails; the
+    facet-candidate search gives the rest.
     """
     frames = frames_of(axes, tangents)
     forces = forces_of(frames, mu, m)
@@ -141,30 +162,50 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights):
             for d in range(6):
                 norm += wrenches[i, j, d] * wrenches[i, j, d]
             largest = max(largest, np.sqrt(norm))
-    ranked = np.zeros(ncase, np.bool_)
-    any_ranked = False
-    for c in range(ncase):
-        ranked[c] = _full_rank(wrenches, weights[c])
-        any_ranked |= ranked[c]
     q = np.zeros(ncase)
     q_sum = np.zeros(ncase)
     closed = np.zeros(ncase, np.bool_)
-    if not any_ranked:
-        return q, q_sum, closed
-    # one candidate set serves every case: scaling a summand keeps its faces and normal fan
-    best = np.full(ncase, np.inf)
-    faces = minkowski_faces(maps, forces, frames)
-    _run_search(faces, search.MINKOWSKI, np.zeros((0, 6)), wrenches, weights, best)
+    threshold = np.zeros(ncase)
+    search_sum = np.zeros(ncase, np.bool_)  # the union value still to be searched
+    searched = []  # the cases the Minkowski value is still to be searched for
     for c in range(ncase):
+        if not _full_rank(wrenches, weights[c]):
+            continue
         top = 0.0
         for i in range(n):
             top = max(top, weights[c, i])
-        closed[c] = ranked[c] and best[c] > FORCE_CLOSURE_REL * top * largest
-    if closed.any():
+        threshold[c] = FORCE_CLOSURE_REL * top * largest
+        status, value = hull.FAILED, 0.0
+        if max_points > 0:
+            status, value, _ = hull.expand(wrenches, weights[c], threshold[c], max_points)
+        if status == hull.FAILED:
+            searched.append(c)
+            continue
+        if status == hull.OPEN:
+            continue
+        closed[c] = True
+        q[c] = value
+        status, value, _ = hull.expand(_union_points(wrenches, weights[c]), np.ones(1), 0.0, max_points)
+        if status == hull.DONE:
+            q_sum[c] = value
+        else:
+            search_sum[c] = True
+    if len(searched) > 0:
+        # one candidate set serves every case: scaling a summand keeps its faces and normal fan
+        cases = np.array(searched)
+        best = np.full(len(searched), np.inf)
+        faces = minkowski_faces(maps, forces, frames)
+        _run_search(faces, search.MINKOWSKI, np.zeros((0, 6)), wrenches, weights[cases], best)
+        for a in range(len(searched)):
+            c = cases[a]
+            if best[a] > threshold[c]:
+                closed[c] = True
+                q[c] = best[a]
+                search_sum[c] = True
+    if search_sum.any():
         union = union_faces(maps, forces, frames, wrenches)  # the tests do not depend on the scales
         for c in range(ncase):
-            if closed[c]:
-                q[c] = best[c]
+            if search_sum[c]:
                 q_sum[c] = _union_case(union, wrenches, weights[c])
     return q, q_sum, closed
 
@@ -181,6 +222,7 @@ def grasp_quality(
     reference: Array | None = None,
     magnitudes: Array | None = None,
     tangents: Array | None = None,
+    method: str = "hull",
 ) -> GraspQuality:
     """Q_LRW and Q'_LRW for case A (unit primitives) and, if ``magnitudes`` is given, case B.
 
@@ -194,11 +236,15 @@ def grasp_quality(
     reference : (3,) torque reference point, default the origin.
     magnitudes : (n,) |f_i| >= 0 for case B (0 drops the contact from case B), None: no case B.
     tangents : (n, 3) or None; e2 before orthogonalisation, NaN rows use the default rule.
+    method : "hull" (the expanding hull, with the search where its checks fail) or "search" (the
+        facet-candidate search only; an independent exact method, for cross-checks).
 
     Returns
     -------
     GraspQuality; a case that is not force closure has both values 0.
     """
+    if method not in ("hull", "search"):
+        raise ValueError(f"method: expected 'hull' or 'search', got {method!r}")
     points = as_rows(positions, -1)
     n = points.shape[0]
     ref = np.zeros(3) if reference is None else np.asarray(reference, dtype=np.float64).reshape(3)
@@ -207,7 +253,7 @@ def grasp_quality(
         cases.append(np.asarray(magnitudes, dtype=np.float64).reshape(n))
     q, q_sum, closed = _core(
         points, as_rows(axes, n), as_rows(tangents, n), float(mu), int(m), float(rho), np.ascontiguousarray(ref),
-        np.stack(cases),
+        np.stack(cases), hull.MAX_POINTS if method == "hull" else 0,
     )  # fmt: skip
     results = [
         CaseQuality(q_lrw=float(q[c]), q_lrw_sum=float(q_sum[c]), force_closure=bool(closed[c]))

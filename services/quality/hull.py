@@ -1,0 +1,471 @@
+"""Q of a GWS by an expanding inner hull (route 1 of ../shared/algorithms.md), without enumeration.
+
+The GWS P is known only through its support function h(u) = sum_i s_i max(0, max_j u.w_ij) and
+the points that attain it (``_support``; the union GWS is the same with one summand that holds
+every scaled primitive). We keep a set S of points of P and the convex hull of S, updated point
+by point (beneath-beyond: the facets that see the new point are replaced by the cone from it over
+their horizon ridges). conv(S) lies inside P, so its facet nearest to the origin, at distance d,
+gives d <= Q, and h at that facet's normal n gives Q <= h(n). When h(n) - d is within rounding,
+that facet is one of P's and Q = h(n); otherwise the support point for n lies beyond the facet
+and is added. While the origin lies outside conv(S) the nearest facet has d < 0 and the same step
+pushes the hull towards it; an h(n) at or below the force-closure threshold shows that the origin
+is not strictly inside P.
+
+A new facet's plane is the seen facet's plane turned about the horizon ridge until it meets the
+point: with a the point's height above the seen facet (> 0) and b its height above the hidden
+neighbour (<= 0 up to ``EPS_REL``), a (n_g, d_g) - b (n_f, d_f) contains the ridge and the point
+and faces outwards. Each new facet is checked against its six vertices (``FIT_REL``), the horizon
+must close (each new 4-face shared by exactly two new facets), a point may not be added twice,
+and points and facets are capped. When a check fails the result is FAILED and the caller uses the
+facet-candidate search (``search.py``) instead, which is exact in every case.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .jit import kernel, leaf
+
+DONE, OPEN, FAILED = 0, 1, 2  # Q found; the origin is not strictly inside; a check failed
+#: heights above a facet within EPS_REL * scale count as on it (scale: the largest support point
+#: norm, sum_i s_i max_j |w_ij|); a few dozen roundings of the terms of a height
+EPS_REL = 1e-14
+#: the expansion stops when h(n) - d <= max(STOP_REL * h(n), EPS_REL * scale)
+STOP_REL = 1e-13
+#: every vertex of a new facet lies within FIT_REL * scale of the facet's plane, or FAILED
+FIT_REL = 1e-10
+#: each vertex of the initial simplex lies this far (times scale) off the span of the earlier ones
+SIMPLEX_REL = 1e-7
+#: caps on the points and the facets of the inner hull (5 contacts, m = 8 use about 70 and 4,000)
+MAX_POINTS = 1000
+MAX_FACETS = 1 << 18
+#: point indices are packed four to an int64 key in ``_link``
+_KEY_BITS = 15
+
+
+@leaf
+def _support(u: np.ndarray, w: np.ndarray, s: np.ndarray, out: np.ndarray) -> float:
+    """h(u), and out = a support point: sum_i s_i times contact i's best primitive (if > 0)."""
+    n, m = w.shape[0], w.shape[1]
+    for t in range(6):
+        out[t] = 0.0
+    h = 0.0
+    for i in range(n):
+        if s[i] <= 0.0:
+            continue
+        top, pick = 0.0, -1
+        for j in range(m):
+            c = 0.0
+            for t in range(6):
+                c += u[t] * w[i, j, t]
+            if c > top:
+                top, pick = c, j
+        if pick >= 0:
+            h += s[i] * top
+            for t in range(6):
+                out[t] += s[i] * w[i, pick, t]
+    return h
+
+
+@leaf
+def _height(pl: np.ndarray, f: int, x: np.ndarray) -> float:
+    """Signed distance of x above the plane of facet f."""
+    c = -pl[f, 6]
+    for t in range(6):
+        c += pl[f, t] * x[t]
+    return c
+
+
+@leaf
+def _fits(pl: np.ndarray, f: int, fv: np.ndarray, pts: np.ndarray, tol: float) -> bool:
+    """Whether the six vertices of facet f lie within tol of its plane."""
+    for k in range(6):  # noqa: SIM110 (no generators in compiled code)
+        if abs(_height(pl, f, pts[fv[f, k]])) > tol:
+            return False
+    return True
+
+
+@leaf
+def _orthogonalise(basis: np.ndarray, k: int, v: np.ndarray) -> float:
+    """basis[k] = v minus its projection on the orthonormal basis[:k] (twice), normalised; returns
+    the norm of that residual."""
+    for t in range(6):
+        basis[k, t] = v[t]
+    for _ in range(2):
+        for r in range(k):
+            c = 0.0
+            for t in range(6):
+                c += basis[r, t] * basis[k, t]
+            for t in range(6):
+                basis[k, t] -= c * basis[r, t]
+    norm = 0.0
+    for t in range(6):
+        norm += basis[k, t] * basis[k, t]
+    norm = np.sqrt(norm)
+    if norm > 0.0:
+        for t in range(6):
+            basis[k, t] /= norm
+    return norm
+
+
+@kernel
+def _pool(w: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, float]:
+    """Points of P to start from, (12 + n m, 6): the support points on the 12 signed axes, then
+    every primitive times its weight (the other summands hold the origin); and the least h seen."""
+    n, m = w.shape[0], w.shape[1]
+    pool = np.empty((12 + n * m, 6))
+    u = np.zeros(6)
+    least = np.inf
+    for q in range(12):
+        u[:] = 0.0
+        u[q // 2] = 1.0 if q % 2 == 0 else -1.0
+        least = min(least, _support(u, w, s, pool[q]))
+    for i in range(n):
+        for j in range(m):
+            for t in range(6):
+                pool[12 + i * m + j, t] = max(s[i], 0.0) * w[i, j, t]
+    return pool, least
+
+
+@kernel
+def _simplex(pool: np.ndarray, pts: np.ndarray, scale: float) -> bool:
+    """pts[:7] = seven pool points spanning R^6 affinely, greedily: the longest, then each time the
+    one farthest from the affine span of those taken. False when the pool is (nearly) flat."""
+    basis = np.zeros((6, 6))
+    x = np.empty(6)
+    far, pick = -1.0, 0
+    for q in range(pool.shape[0]):
+        c = 0.0
+        for t in range(6):
+            c += pool[q, t] * pool[q, t]
+        if c > far:
+            far, pick = c, q
+    pts[0] = pool[pick]
+    for k in range(1, 7):
+        far, pick = -1.0, 0
+        for q in range(pool.shape[0]):
+            for t in range(6):
+                x[t] = pool[q, t] - pts[0, t]
+            res = _orthogonalise(basis, k - 1, x)
+            if res > far:
+                far, pick = res, q
+        if not far > SIMPLEX_REL * scale:
+            return False
+        for t in range(6):
+            x[t] = pool[pick, t] - pts[0, t]
+        _orthogonalise(basis, k - 1, x)
+        pts[k] = pool[pick]
+    return True
+
+
+@kernel
+def _simplex_plane(pts: np.ndarray, verts: np.ndarray, other: int, out: np.ndarray) -> None:
+    """out = (n, d): the plane through the six points ``verts``, n pointing away from point other."""
+    basis = np.zeros((6, 6))
+    v = np.zeros(6)
+    for k in range(1, 6):
+        for t in range(6):
+            v[t] = pts[verts[k], t] - pts[verts[0], t]
+        _orthogonalise(basis, k - 1, v)
+    best, pick = -1.0, 0
+    for axis in range(6):  # complete with the unit axis least in the span
+        res = 1.0
+        for r in range(5):
+            res -= basis[r, axis] * basis[r, axis]
+        if res > best:
+            best, pick = res, axis
+    v[:] = 0.0
+    v[pick] = 1.0
+    _orthogonalise(basis, 5, v)
+    d = side = 0.0
+    for t in range(6):
+        d += basis[5, t] * pts[verts[0], t]
+        side += basis[5, t] * (pts[other, t] - pts[verts[0], t])
+    sign = -1.0 if side > 0.0 else 1.0
+    for t in range(6):
+        out[t] = sign * basis[5, t]
+    out[6] = sign * d
+
+
+@kernel
+def _new_hull(pts: np.ndarray, fit: float, cap: int):
+    """The hull of the simplex pts[:7], and whether its planes fit. The hull is a tuple of arrays
+    by facet: vertices fv (cap, 6); neighbours fn, fn[f, k] across the ridge opposite fv[f, k];
+    planes pl (cap, 7), outward unit normal and offset d (n.x <= d inside); alive; the stamp and
+    the verdict of the last visit (mark, seen); then scratch: the free slots, the search stack,
+    the visible facets, the horizon ridges (facet, k) (6 cap, 2)."""
+    fv = np.empty((cap, 6), np.int64)
+    fn = np.empty((cap, 6), np.int64)
+    pl = np.empty((cap, 7))
+    alive = np.zeros(cap, np.bool_)
+    mark = np.zeros(cap, np.int64)
+    seen = np.zeros(cap, np.bool_)
+    ok = True
+    for f in range(7):
+        k = 0
+        for v in range(7):
+            if v != f:
+                fv[f, k] = v
+                fn[f, k] = v  # the facet opposite vertex v
+                k += 1
+        _simplex_plane(pts, fv[f], f, pl[f])
+        ok &= _fits(pl, f, fv, pts, fit)
+        alive[f] = True
+    free, stack, visible = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.int64)
+    return (fv, fn, pl, alive, mark, seen, free, stack, visible, np.empty((6 * cap, 2), np.int64)), ok
+
+
+@kernel
+def _grown(hull, size: int):
+    """The hull's arrays with room for ``size`` facets."""
+    fv, fn, pl, alive, mark, seen, free, stack, visible, hor = hull
+    cap = fv.shape[0]
+    alive, mark = _grow(alive, size), _grow(mark, size)
+    alive[cap:] = False
+    mark[cap:] = 0
+    return (
+        _grow(fv, size), _grow(fn, size), _grow(pl, size), alive, mark, _grow(seen, size),
+        _grow(free, size), _grow(stack, size), _grow(visible, size), _grow(hor, 6 * size),
+    )  # fmt: skip
+
+
+@kernel
+def _grow(a: np.ndarray, size: int) -> np.ndarray:
+    out = np.empty((size,) + a.shape[1:], a.dtype)  # noqa: RUF005 (numba builds no starred tuples)
+    out[: a.shape[0]] = a
+    return out
+
+
+@leaf
+def _nearest(pl: np.ndarray, alive: np.ndarray, top: int) -> int:
+    """The live facet with the least offset (nearest to the origin, or farthest beyond it)."""
+    f, d = -1, np.inf
+    for g in range(top):
+        if alive[g] and pl[g, 6] < d:
+            f, d = g, pl[g, 6]
+    return f
+
+
+@leaf
+def _horizon(hull, f: int, x: np.ndarray, stamp: int, eps: float) -> tuple[int, int]:
+    """Mark the facets that see x, from f (which does) over neighbours, into ``visible``, and the
+    ridges between them and the rest into ``hor``; returns how many of each."""
+    _fv, fn, pl, _alive, mark, seen, _free, stack, visible, hor = hull
+    stack[0] = f
+    mark[f] = stamp
+    seen[f] = True
+    sp, nv, nh = 1, 0, 0
+    while sp > 0:
+        sp -= 1
+        g = stack[sp]
+        visible[nv] = g
+        nv += 1
+        for k in range(6):
+            nb = fn[g, k]
+            if mark[nb] != stamp:
+                mark[nb] = stamp
+                seen[nb] = _height(pl, nb, x) > eps
+                if seen[nb]:
+                    stack[sp] = nb
+                    sp += 1
+                    continue
+            if not seen[nb]:
+                hor[nh, 0], hor[nh, 1] = g, k
+                nh += 1
+    return nv, nh
+
+
+@kernel
+def _cone(hull, counts: np.ndarray, nv: int, nh: int, new: int, pts: np.ndarray, fit: float) -> bool:
+    """Replace the visible facets by the cone from point ``new`` over the horizon ridges.
+    counts = (top, free slots) of the facet arrays, updated. False when a check fails."""
+    fv, fn, pl, alive, mark, _seen, free, _stack, visible, hor = hull
+    x = pts[new]
+    slots = np.empty(nh, np.int64)
+    for e in range(nh):
+        g, k = hor[e, 0], hor[e, 1]
+        nb = fn[g, k]
+        if counts[1] > 0:
+            counts[1] -= 1
+            slot = free[counts[1]]
+        else:
+            slot = counts[0]
+            counts[0] += 1
+        slots[e] = slot
+        fv[slot] = fv[g]
+        fv[slot, k] = new
+        fn[slot, k] = nb
+        back = -1
+        for r in range(6):
+            if fn[nb, r] == g:
+                back = r
+        if back < 0:
+            return False
+        fn[nb, back] = slot
+        a, b = _height(pl, g, x), _height(pl, nb, x)
+        norm = 0.0
+        for t in range(7):
+            pl[slot, t] = a * pl[nb, t] - b * pl[g, t]
+        for t in range(6):
+            norm += pl[slot, t] * pl[slot, t]
+        norm = np.sqrt(norm)
+        if not norm > 0.0:
+            return False
+        for t in range(7):
+            pl[slot, t] /= norm
+        if not _fits(pl, slot, fv, pts, fit):
+            return False
+        alive[slot] = True
+        mark[slot] = 0
+    if not _link(fv, fn, hor, slots, nh):
+        return False
+    for e in range(nv):
+        alive[visible[e]] = False
+        free[counts[1]] = visible[e]
+        counts[1] += 1
+    return True
+
+
+@leaf
+def _sort4(a: int, b: int, c: int, d: int) -> tuple[int, int, int, int]:
+    if a > b:
+        a, b = b, a
+    if c > d:
+        c, d = d, c
+    if a > c:
+        a, c = c, a
+    if b > d:
+        b, d = d, b
+    if b > c:
+        b, c = c, b
+    return a, b, c, d
+
+
+@kernel
+def _link(fv: np.ndarray, fn: np.ndarray, hor: np.ndarray, slots: np.ndarray, nh: int) -> bool:
+    """Connect the new facets among themselves: the ridge of new facet e opposite its vertex j
+    (other than the new point) is shared with the one new facet that holds the same four horizon
+    vertices, found in a hash table. False when the horizon does not close (a 4-face not shared
+    by exactly two new facets)."""
+    size, bits = 16, 4
+    while size < 4 * nh:
+        size, bits = 2 * size, bits + 1
+    table = np.full(size, -1, np.int64)  # -1 empty, -2 matched, else 6 e + j
+    keys = np.empty(size, np.int64)
+    four = np.empty(4, np.int64)
+    pending = 0
+    for e in range(nh):
+        slot, k = slots[e], hor[e, 1]
+        for j in range(6):
+            if j == k:
+                continue
+            c = 0
+            for r in range(6):
+                if r != j and r != k:
+                    four[c] = fv[slot, r]
+                    c += 1
+            a, b, cc, d = _sort4(four[0], four[1], four[2], four[3])
+            key = (((((a << _KEY_BITS) + b) << _KEY_BITS) + cc) << _KEY_BITS) + d
+            h = (np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(64 - bits)  # Fibonacci hashing
+            while table[h] != -1 and keys[h] != key:
+                h = (h + np.uint64(1)) & np.uint64(size - 1)
+            if table[h] == -1:
+                table[h] = 6 * e + j
+                keys[h] = key
+                pending += 1
+            elif table[h] == -2:
+                return False  # a third facet on the same four vertices
+            else:
+                eo, jo = table[h] // 6, table[h] % 6
+                fn[slot, j] = slots[eo]
+                fn[slots[eo], jo] = slot
+                table[h] = -2
+                pending -= 1
+    return pending == 0
+
+
+@leaf
+def _known(pts: np.ndarray, npts: int, x: np.ndarray, eps: float) -> bool:
+    """Whether x is within eps (in every coordinate) of one of pts[:npts]."""
+    for p in range(npts):
+        near = True
+        for t in range(6):
+            near &= abs(pts[p, t] - x[t]) <= eps
+        if near:
+            return True
+    return False
+
+
+@kernel
+def _scale(w: np.ndarray, s: np.ndarray) -> float:
+    """sum_i s_i max_j |w_ij|: no support point is longer."""
+    scale = 0.0
+    for i in range(w.shape[0]):
+        big = 0.0
+        for j in range(w.shape[1]):
+            c = 0.0
+            for t in range(6):
+                c += w[i, j, t] * w[i, j, t]
+            big = max(big, np.sqrt(c))
+        scale += max(s[i], 0.0) * big
+    return scale
+
+
+@kernel
+def expand(w: np.ndarray, s: np.ndarray, threshold: float, max_points: int) -> tuple[int, float, int]:
+    """Q of the GWS whose support function is sum_i s_i max(0, max_j u.w_ij).
+
+    Parameters
+    ----------
+    w : (n, m, 6) primitive wrenches (for the union GWS: (1, N, 6), the scaled primitives).
+    s : (n,) weights >= 0.
+    threshold : force closure needs Q above this.
+    max_points : cap on the points of the inner hull.
+
+    Returns
+    -------
+    (status, value, points): DONE and value = Q (> threshold); OPEN and value = an h(u) <=
+    threshold (the origin is not strictly inside); FAILED (use the search). points: those used.
+    """
+    scale = _scale(w, s)
+    if not scale > 0.0:
+        return OPEN, 0.0, 0
+    eps = EPS_REL * scale
+    fit = FIT_REL * scale
+    pool, best = _pool(w, s)
+    if best <= threshold:
+        return OPEN, best, 0
+    pts = np.empty((max_points + 7, 6))
+    if not _simplex(pool, pts, scale):
+        return FAILED, best, 0
+    hull, ok = _new_hull(pts, fit, 256)
+    if not ok:
+        return FAILED, best, 0
+    npts = 7
+    counts = np.array([7, 0])  # facet slots used, free slots
+    u = np.empty(6)
+    x = np.empty(6)
+    while True:
+        f = _nearest(hull[2], hull[3], counts[0])
+        d = hull[2][f, 6]
+        u[:] = hull[2][f, :6]
+        h = _support(u, w, s, x)
+        best = min(best, h)
+        if best <= threshold:
+            return OPEN, best, npts
+        if h - d <= max(STOP_REL * h, eps):
+            return DONE, best, npts
+        if npts == pts.shape[0]:
+            return FAILED, best, npts
+        if _known(pts, npts, x, eps):
+            return FAILED, best, npts  # no progress: the hull is wrong near f
+        pts[npts] = x
+        npts += 1
+        nv, nh = _horizon(hull, f, x, npts, eps)
+        cap = hull[0].shape[0]
+        if counts[1] + cap - counts[0] < nh:
+            if counts[0] + nh > MAX_FACETS:
+                return FAILED, best, npts
+            hull = _grown(hull, max(2 * cap, counts[0] + nh))
+        if not _cone(hull, counts, nv, nh, npts - 1, pts, fit):
+            return FAILED, best, npts

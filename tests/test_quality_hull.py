@@ -1,0 +1,140 @@
+"""The expanding inner hull (hull.py): its beneath-beyond steps against Qhull, its values against
+the facet-candidate search, and the fallback to the search when a check fails."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import ConvexHull
+
+from services.quality import grasp_quality, hull, lrw
+from services.quality.wrenches import primitive_wrenches, pyramid_forces, pyramid_frames, wrench_maps
+
+
+def insert_all(points: np.ndarray):
+    """The hull of ``points`` (general position) built by the module's own steps: the simplex of
+    the first seven, then every point that some facet sees, from the facet that sees it most."""
+    scale = float(np.linalg.norm(points, axis=1).max())
+    eps, fit = hull.EPS_REL * scale, hull.FIT_REL * scale
+    pts = np.empty_like(points)
+    pts[:7] = points[:7]
+    state, ok = hull._new_hull(pts, fit, 8)
+    assert ok
+    counts = np.array([7, 0])
+    npts = 7
+    for x in points[7:]:
+        pl, alive = state[2], state[3]
+        heights = pl[: counts[0], :6] @ x - pl[: counts[0], 6]
+        heights[~alive[: counts[0]]] = -np.inf
+        if heights.max() <= eps:
+            continue
+        pts[npts] = x
+        npts += 1
+        nv, nh = hull._horizon(state, int(heights.argmax()), x, npts, eps)
+        cap = state[0].shape[0]
+        if counts[1] + cap - counts[0] < nh:
+            state = hull._grown(state, max(2 * cap, counts[0] + nh))
+        assert hull._cone(state, counts, nv, nh, npts - 1, pts, fit)
+    return state, counts, pts[:npts]
+
+
+def test_beneath_beyond_builds_the_same_hull_as_qhull():
+    rng = np.random.default_rng(3)
+    points = rng.normal(size=(40, 6))
+    (fv, fn, pl, alive, *_), counts, _ = insert_all(points)
+    live = np.flatnonzero(alive[: counts[0]])
+    ours = pl[live]
+    theirs = ConvexHull(points).equations  # (n, d) with n.x + d <= 0 inside
+    assert len(ours) == len(theirs)
+    ours = ours[np.lexsort(ours[:, ::-1].T)]
+    theirs = np.column_stack([theirs[:, :6], -theirs[:, 6]])
+    theirs = theirs[np.lexsort(theirs[:, ::-1].T)]
+    np.testing.assert_allclose(ours, theirs, atol=1e-9)
+    for f in live:  # neighbours are mutual, live, and share all but one vertex
+        for k in range(6):
+            g = fn[f, k]
+            assert alive[g] and f in fn[g]
+            assert len(set(fv[f]) & set(fv[g])) == 5 and fv[f, k] not in fv[g]
+
+
+def test_an_open_horizon_is_refused():
+    fv = np.array([[0, 1, 2, 3, 4, 9]])
+    fn = np.zeros((1, 6), np.int64)
+    hor = np.array([[0, 5]])
+    assert not hull._link(fv, fn, hor, np.array([0]), 1)  # its five 4-faces have no partner
+
+
+def wrenches(p, axes, reference, mu, m, rho):
+    return primitive_wrenches(wrench_maps(p, reference, rho), pyramid_forces(pyramid_frames(axes), mu, m))
+
+
+def random_grasp(rng: np.random.Generator, n: int):
+    p = rng.normal(size=(n, 3))
+    p = 0.05 * p / np.linalg.norm(p, axis=1, keepdims=True)
+    return p, -p + 0.02 * rng.normal(size=(n, 3)), 0.01 * rng.normal(size=3), rng.uniform(0.2, 8.0, size=n)
+
+
+CASES = [(n, m, mu, seed) for n in (3, 4, 5) for m in (4, 6, 8) for mu in (0.2, 0.5, 1.0) for seed in range(2)]
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize(("n", "m", "mu", "seed"), CASES)
+def test_hull_values_equal_the_search(n, m, mu, seed):
+    rng = np.random.default_rng(100 * n + 10 * m + seed + int(10 * mu))
+    p, axes, reference, mags = random_grasp(rng, n)
+    fast = grasp_quality(p, axes, mu, m, rho=10.0, reference=reference, magnitudes=mags)
+    slow = grasp_quality(p, axes, mu, m, rho=10.0, reference=reference, magnitudes=mags, method="search")
+    for a, b in ((fast.unit, slow.unit), (fast.measured, slow.measured)):
+        assert a is not None and b is not None
+        assert a.force_closure == b.force_closure
+        assert a.q_lrw == pytest.approx(b.q_lrw, rel=1e-11, abs=1e-15)
+        assert a.q_lrw_sum == pytest.approx(b.q_lrw_sum, rel=1e-11, abs=1e-15)
+
+
+def test_hull_cases_include_both_outcomes():
+    closed = []
+    for n, m, mu, seed in CASES:
+        rng = np.random.default_rng(100 * n + 10 * m + seed + int(10 * mu))
+        p, axes, reference, _ = random_grasp(rng, n)
+        closed.append(grasp_quality(p, axes, mu, m, rho=10.0, reference=reference).unit.force_closure)
+    assert any(closed) and not all(closed)
+
+
+def test_a_one_sided_grasp_is_open():
+    rng = np.random.default_rng(5)
+    p = 0.05 * rng.normal(size=(4, 3))
+    w = wrenches(p, np.tile([0.0, 0.0, 1.0], (4, 1)), np.zeros(3), 0.5, 6, 10.0)  # all push up
+    status, value, _ = hull.expand(w, np.ones(4), 1e-9, hull.MAX_POINTS)
+    assert status == hull.OPEN and value <= 1e-9
+
+
+def test_a_capped_hull_fails_and_the_search_gives_the_values():
+    rng = np.random.default_rng(8)
+    p, axes, reference, mags = random_grasp(rng, 4)
+    w = wrenches(p, axes, reference, 0.5, 8, 10.0)
+    assert hull.expand(w, np.ones(4), 1e-9, 1)[0] == hull.FAILED  # needs more than one point
+    assert hull.expand(w, np.ones(4), 1e-9, hull.MAX_POINTS)[0] == hull.DONE
+    weights = np.stack([np.ones(4), mags])
+    nan = np.full((4, 3), np.nan)
+    args = (p, axes, nan, 0.5, 8, 10.0, reference, weights)
+    capped = lrw._core(*args, 1)
+    full = lrw._core(*args, hull.MAX_POINTS)
+    searched = lrw._core(*args, 0)
+    for a, b, c in zip(capped, full, searched, strict=True):
+        np.testing.assert_array_equal(a, c)  # every value came from the search
+        np.testing.assert_allclose(b, c, rtol=1e-11)
+
+
+def test_hull_value_never_falls_below_the_search():
+    """Every hull value is h at a unit vector, so it is >= Q; the stop rule bounds it from above."""
+    rng = np.random.default_rng(11)
+    for _ in range(10):
+        p, axes, reference, _ = random_grasp(rng, 4)
+        w = wrenches(p, axes, reference, 0.4, 6, 10.0)
+        status, value, _ = hull.expand(w, np.ones(4), 1e-9, hull.MAX_POINTS)
+        q = grasp_quality(p, axes, 0.4, 6, rho=10.0, reference=reference, method="search").unit
+        if status == hull.DONE:
+            assert q.force_closure
+            assert q.q_lrw * (1 - 1e-13) <= value <= q.q_lrw * (1 + hull.STOP_REL) + hull.EPS_REL * 40
+        else:
+            assert status == hull.OPEN and not q.force_closure
