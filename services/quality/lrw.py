@@ -1,15 +1,20 @@
 """Exact Q_LRW (Minkowski-sum GWS, each force <= 1) and Q'_LRW (union GWS, sum of forces <= 1).
 
-Q_LRW: every facet of P = C_1 + ... + C_n (C_i = conv(0, w_i1..w_im)) is a sum of faces of the C_i
-whose direction spaces add up to 5 dimensions, so its normal is orthogonal to five face directions.
-We generate those normals ("facet candidates", by a compiled pruned search in ``search.py``),
-keep the ones whose faces really support their pyramids in that direction, and take the minimum
-of the support function
-h(u) = sum_i max(0, max_j u.w_ij): h(u) >= Q for every unit u, with equality at the nearest facet,
-so the value is exact. The face structure does not depend on the force magnitudes, so one candidate
-set serves both cases.
-Q'_LRW: the same construction one dimension up: a facet (u, t) of the union hull is orthogonal to the
-lifted vertices (s_i w_ij, -1) of faces of the base polygons; Q' = min of max(0, max_ij s_i u.w_ij).
+Both rest on the support function h(u) = sum_i s_i max(0, max_j u.w_ij) of P = s_1 C_1 + ... +
+s_n C_n (C_i = conv(0, w_i1..w_im)): h(u) >= Q for every unit u, with equality at the normal of
+the nearest facet. Two exact methods find that minimum:
+
+* the expanding inner hull (``hull.py``, the default): conv of support points inside P, grown at
+  its nearest facet until that facet is one of P's; the union GWS is the same with one summand
+  holding every scaled primitive;
+* the facet-candidate search (``search.py``, where a check of the hull fails, or with
+  ``method="search"``): every facet of P is a sum of faces of the C_i whose directions span 5
+  dimensions, so its normal is orthogonal to five face directions; the search generates those
+  normals, keeps the ones whose faces support their pyramids there, and takes the least h. The
+  face structure does not depend on the magnitudes, so one candidate set serves both cases. For
+  Q'_LRW the same one dimension up: a facet (u, t) of the union hull is orthogonal to the lifted
+  vertices (s_i w_ij, -1) of faces of the base polygons.
+
 Force closure (origin strictly inside) is the same set-wise condition for both models: a rank test,
 then min h > ``FORCE_CLOSURE_REL`` * scale (see ``tolerances.py`` and docs/quality.md).
 """
