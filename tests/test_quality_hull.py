@@ -123,6 +123,19 @@ def test_a_capped_hull_fails_and_the_search_gives_the_values():
     for a, b, c in zip(capped, full, searched, strict=True):
         np.testing.assert_array_equal(a, c)  # every value came from the search
         np.testing.assert_allclose(b, c, rtol=1e-11)
+    assert not capped[3].any()  # nothing unresolved
+
+
+def test_the_search_is_not_attempted_beyond_its_contact_limit():
+    rng = np.random.default_rng(9)
+    n = lrw.SEARCH_MAX_CONTACTS + 1
+    p, axes, reference, mags = random_grasp(rng, n)
+    args = (p, axes, np.full((n, 3), np.nan), 0.5, 6, 10.0, reference, np.stack([np.ones(n), mags]))
+    assert lrw._core(*args, hull.MAX_POINTS)[0].all()  # the hull alone scores this grasp
+    q, q_sum, closed, unresolved = lrw._core(*args, 1)  # a hull that fails at once
+    assert unresolved.all() and not closed.any() and not q.any() and not q_sum.any()
+    with pytest.raises(lrw.QualityError, match=f"at most {lrw.SEARCH_MAX_CONTACTS} contacts, got {n}"):
+        grasp_quality(p, axes, 0.5, 6, rho=10.0, reference=reference, method="search")
 
 
 def test_hull_value_never_falls_below_the_search():

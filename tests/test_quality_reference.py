@@ -152,11 +152,13 @@ def test_extra_measures():
         ({"reference": [0, 0]}, "reference"),
         ({"contacts": []}, "contacts"),
         ({"measures": ["speed"]}, "measures"),
+        ({"measures": ["volume"], "edges": 64}, "measures"),  # 65^4 points: refused, not run for hours
         ({"colour": "red"}, "colour"),
     ],
 )
 def test_bad_top_level_fields(change, field):
-    grasp = {"mu": 0.5, "edges": 6, "contacts": [{"position": [1, 0, 0], "force": [-1, 0, 0]}]}
+    contacts = [{"position": [np.cos(a), np.sin(a), 0], "force": [-np.cos(a), -np.sin(a), 0]} for a in (0, 2, 4, 5)]
+    grasp = {"mu": 0.5, "edges": 6, "contacts": contacts}
     grasp.update(change)
     with pytest.raises(GraspInputError) as err:
         evaluate(grasp)

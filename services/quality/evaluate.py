@@ -14,13 +14,16 @@ from typing import Any
 
 import numpy as np
 
-from .lrw import grasp_quality
+from .lrw import QualityError, grasp_quality
 from .tolerances import ZERO_FORCE_REL
 from .wrenches import primitive_wrenches, pyramid_forces, pyramid_frames, wrench_maps
 
 MEASURES = ("sigma_min", "volume", "isotropy")
-#: the cost grows like edges^5 for 5 contacts: beyond this a request would exhaust memory
+#: the hull's cost hardly grows with the edges, but the fallback search's grows as (2 edges)^(n-2)
 MAX_EDGES = 64
+#: the ``volume`` measure runs Qhull on the (edges + 1)^contacts Minkowski points (4 contacts,
+#: m = 8: 6,561 points, about 5 s a case); beyond this a request would take minutes or more
+MAX_VOLUME_POINTS = 20_000
 _TOP_KEYS = {"mu", "edges", "rho", "reference", "contacts", "measures"}
 _CONTACT_KEYS = {"position", "force", "normal", "tangent"}
 
@@ -137,16 +140,25 @@ def evaluate(grasp: dict[str, Any], measures: list[str] | None = None) -> dict[s
     pos_arr = np.stack(positions)
     measured_wanted = bool(has_force.any())
     mags = np.where(has_force, magnitudes, 0.0)
-    result = grasp_quality(
-        pos_arr,
-        axes_arr,
-        mu,
-        edges,
-        rho=rho,
-        reference=reference,
-        magnitudes=mags if measured_wanted else None,
-        tangents=tang_arr,
-    )
+    if "volume" in wanted and (edges + 1) ** len(contacts) > MAX_VOLUME_POINTS:
+        raise GraspInputError(
+            "measures",
+            f"volume enumerates (edges + 1)^contacts = {edges + 1}^{len(contacts)} points, more than "
+            f"{MAX_VOLUME_POINTS:,}: ask for it with fewer contacts or edges",
+        )
+    try:
+        result = grasp_quality(
+            pos_arr,
+            axes_arr,
+            mu,
+            edges,
+            rho=rho,
+            reference=reference,
+            magnitudes=mags if measured_wanted else None,
+            tangents=tang_arr,
+        )
+    except QualityError as exc:
+        raise GraspInputError("contacts", str(exc)) from exc
     out: dict[str, Any] = {
         "unit": result.unit.as_dict(),
         "measured": result.measured.as_dict() if result.measured is not None else None,

@@ -31,6 +31,13 @@ from .jit import kernel
 from .tolerances import CANDIDATE_REL, FORCE_CLOSURE_REL, RANK_REL, VALID_REL
 from .wrenches import Array, as_rows, forces_of, frames_of, maps_of, wrenches_of
 
+#: the fallback search grows as (2m)^(n-2): beyond this many contacts it is not attempted
+SEARCH_MAX_CONTACTS = 6
+
+
+class QualityError(ValueError):
+    """A value could not be computed: the hull's checks failed and the search is out of reach."""
+
 
 @dataclass(frozen=True)
 class CaseQuality:
@@ -146,14 +153,15 @@ def _union_points(wrenches: Array, scales: Array) -> Array:
 
 @kernel
 def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points):
-    """Q_LRW, Q'_LRW and force closure of every case (rows of weights (C, n), s_i >= 0).
+    """Q_LRW, Q'_LRW, force closure and "unresolved" of every case (rows of weights (C, n), s_i >= 0).
 
     Force closure (origin strictly inside) is the same set-wise condition for both models: the
     primitives of the contacts in the case span R^6 and min h > ``FORCE_CLOSURE_REL`` * scale, the
     scale being the largest weight times the largest primitive wrench norm. A case that is not
     force closure gets 0 for both values. Each value comes from the expanding hull (``hull.py``,
     at most ``max_points`` points; 0: not used) unless one of its checks fails; the
-    facet-candidate search gives the rest.
+    facet-candidate search gives the rest, for up to ``SEARCH_MAX_CONTACTS`` contacts. A case
+    whose value needed the search beyond that is unresolved (its values are left 0).
     """
     frames = frames_of(axes, tangents)
     forces = forces_of(frames, mu, m)
@@ -172,6 +180,7 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points)
     closed = np.zeros(ncase, np.bool_)
     threshold = np.zeros(ncase)
     search_sum = np.zeros(ncase, np.bool_)  # the union value still to be searched
+    unresolved = np.zeros(ncase, np.bool_)
     searched = []  # the cases the Minkowski value is still to be searched for
     for c in range(ncase):
         if not _full_rank(wrenches, weights[c]):
@@ -184,7 +193,10 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points)
         if max_points > 0:
             status, value, _ = hull.expand(wrenches, weights[c], threshold[c], max_points)
         if status == hull.FAILED:
-            searched.append(c)
+            if n > SEARCH_MAX_CONTACTS:
+                unresolved[c] = True
+            else:
+                searched.append(c)
             continue
         if status == hull.OPEN:
             continue
@@ -193,6 +205,8 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points)
         status, value, _ = hull.expand(_union_points(wrenches, weights[c]), np.ones(1), 0.0, max_points)
         if status == hull.DONE:
             q_sum[c] = value
+        elif n > SEARCH_MAX_CONTACTS:
+            unresolved[c] = True
         else:
             search_sum[c] = True
     if len(searched) > 0:
@@ -212,7 +226,7 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points)
         for c in range(ncase):
             if search_sum[c]:
                 q_sum[c] = _union_case(union, wrenches, weights[c])
-    return q, q_sum, closed
+    return q, q_sum, closed, unresolved
 
 
 # ---------------------------------------------------------------------------- entry point
@@ -247,6 +261,11 @@ def grasp_quality(
     Returns
     -------
     GraspQuality; a case that is not force closure has both values 0.
+
+    Raises
+    ------
+    QualityError when a value needs the search (the hull's checks failed, or ``method="search"``)
+    for more than ``SEARCH_MAX_CONTACTS`` contacts.
     """
     if method not in ("hull", "search"):
         raise ValueError(f"method: expected 'hull' or 'search', got {method!r}")
@@ -256,10 +275,13 @@ def grasp_quality(
     cases = [np.ones(n)]
     if magnitudes is not None:
         cases.append(np.asarray(magnitudes, dtype=np.float64).reshape(n))
-    q, q_sum, closed = _core(
+    q, q_sum, closed, unresolved = _core(
         points, as_rows(axes, n), as_rows(tangents, n), float(mu), int(m), float(rho), np.ascontiguousarray(ref),
         np.stack(cases), hull.MAX_POINTS if method == "hull" else 0,
     )  # fmt: skip
+    if unresolved.any():
+        what = "the expanding hull failed for this grasp and the" if method == "hull" else "the"
+        raise QualityError(f"{what} facet-candidate search takes at most {SEARCH_MAX_CONTACTS} contacts, got {n}")
     results = [
         CaseQuality(q_lrw=float(q[c]), q_lrw_sum=float(q_sum[c]), force_closure=bool(closed[c]))
         for c in range(len(cases))
