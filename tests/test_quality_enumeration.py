@@ -33,6 +33,7 @@ def enumerated(p, axes, reference, mu, m, rho, scales):
 CASES = (
     [(3, m, seed) for m in (4, 5, 6, 7, 8) for seed in range(3)]
     + [(4, m, seed) for m in (4, 5) for seed in range(3)]
+    + [(4, 6, 0), (4, 7, 0), (4, 8, 0)]  # 2,401 to 6,561 enumerated points: seconds each
     + [(5, 3, seed) for seed in range(2)]
 )
 

@@ -39,7 +39,7 @@ SIMPLEX_REL = 1e-7
 #: caps on the points and the facets of the inner hull (5 contacts, m = 8 use about 70 and 4,000)
 MAX_POINTS = 1000
 MAX_FACETS = 1 << 18
-#: point indices are packed four to an int64 key in ``_link``
+#: point indices (< MAX_POINTS + 7) are packed four to an int64 key in ``_link``
 _KEY_BITS = 15
 
 
@@ -447,6 +447,8 @@ def expand(w: np.ndarray, s: np.ndarray, threshold: float, max_points: int) -> t
     x = np.empty(6)
     while True:
         f = _nearest(hull[2], hull[3], counts[0])
+        if f < 0:
+            return FAILED, best, npts
         d = hull[2][f, 6]
         u[:] = hull[2][f, :6]
         h = _support(u, w, s, x)
@@ -457,7 +459,7 @@ def expand(w: np.ndarray, s: np.ndarray, threshold: float, max_points: int) -> t
             return DONE, best, npts
         if npts == pts.shape[0]:
             return FAILED, best, npts
-        if _known(pts, npts, x, eps):
+        if _known(pts, npts, x, eps) or not _height(hull[2], f, x) > eps:
             return FAILED, best, npts  # no progress: the hull is wrong near f
         pts[npts] = x
         npts += 1
