@@ -85,7 +85,7 @@ def main() -> int:
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     rng = np.random.default_rng(2024)
-    print("quality core vs enumeration (both models, both cases per call; rho = 10/m, mu = 0.5)")
+    print("quality core: hull vs search vs enumeration (both models, both cases per call; rho = 10/m, mu = 0.5)")
     header = (
         f"{'case':<22}{'hull ms':>9}{'target':>8}{'search ms':>11}{'ratio':>7}{'enum ms':>11}{'ratio':>9}"
         f"{'max rel diff':>14}"

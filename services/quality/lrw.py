@@ -206,7 +206,7 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points)
         if status == hull.DONE:
             q_sum[c] = value
         elif n > SEARCH_MAX_CONTACTS:
-            unresolved[c] = True
+            unresolved[c], closed[c], q[c] = True, False, 0.0
         else:
             search_sum[c] = True
     if len(searched) > 0:
