@@ -57,12 +57,12 @@ def main() -> int:
         ) as quality:
             service_status(endpoint, RIG, "quality")
             rss_start = rss_mib(quality.pid)
-            samples: list[tuple[float, float]] = []
+            samples: list[tuple[float, float, float, float]] = []
             lock = threading.Lock()
 
             def on_metrics(m: dict) -> None:
                 with lock:
-                    samples.append((time.time(), m["stamp"], m["compute_time"]))
+                    samples.append((time.time(), m["stamp"], m["compute_time"], m["unit"]["force_closure"]))
 
             raw: list[float] = []
 
@@ -103,7 +103,7 @@ def main() -> int:
     )
     print(
         f"pipeline: compute per set (form set, contacts, both hulls, both cases) "
-        f"p50 {np.median(data[:, 2]) * 1e3:.2f} ms"
+        f"p50 {np.median(data[:, 2]) * 1e3:.2f} ms; force closure in {100 * data[:, 3].mean():.1f} % of the sets"
     )
     stamps = np.sort(data[:, 1])
     gaps = np.diff(stamps) * 1e3

@@ -1,4 +1,4 @@
-"""Quality core speed: the expanding hull vs the facet-candidate search vs the paper's enumeration.
+"""Quality core speed: the default method vs the facet-candidate search alone vs the paper's enumeration.
 
 Both models (Q_LRW, Q'_LRW) and both cases (unit, measured) per call, medians over repetitions, one
 core. The search (``method="search"``, the exact method the hull falls back to) runs in the same
@@ -85,9 +85,10 @@ def main() -> int:
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     rng = np.random.default_rng(2024)
-    print("quality core: hull vs search vs enumeration (both models, both cases per call; rho = 10/m, mu = 0.5)")
+    print("quality core: default (hull, the search for small Minkowski sums) vs the search alone vs enumeration")
+    print("(both models, both cases per call; rho = 10/m, mu = 0.5)")
     header = (
-        f"{'case':<22}{'hull ms':>9}{'target':>8}{'search ms':>11}{'ratio':>7}{'enum ms':>11}{'ratio':>9}"
+        f"{'case':<22}{'core ms':>9}{'target':>8}{'search ms':>11}{'ratio':>7}{'enum ms':>11}{'ratio':>9}"
         f"{'max rel diff':>14}"
     )
     print(header)

@@ -18,12 +18,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from common.messages import ENCODING, Forces, Joints, Pose
 from common.session import ZenohOptions, open_session
 
-Q = list(np.deg2rad([-5, 26, 58, 51, 5, 27, 59, 51, 0, 0, 10, 10, 77, 10, 68, 11]))
+Q = list(np.deg2rad([-5, 26, 58, 51, 5, 27, 59, 51, 0, 0, 10, 10, 77, 10, 68, 11]))  # the tripod posture
+#: sensor-frame forces (N) that make this posture a force-closure tripod at mu = 0.4 (index and
+#: middle read at 63 and 67 degrees off the dome's axis, inside its valid region; Q_LRW 0.0031 N
+#: for unit primitives, 0.0089 N for the measured ones), so that every set runs the whole core:
+#: a grasp that is not force closure ends the hull's search early
 FORCES = {
-    "index": [0.3, -0.2, 2.0],
-    "middle": [-0.1, 0.25, 1.8],
+    "index": [1.51, 0.66, 0.85],
+    "middle": [1.71, -0.94, 0.82],
     "ring": [0.0, 0.0, 0.0],
-    "thumb": [0.2, 0.1, 2.6],
+    "thumb": [-0.47, -0.33, 2.8],
 }
 
 

@@ -33,6 +33,10 @@ from .wrenches import Array, as_rows, forces_of, frames_of, maps_of, wrenches_of
 
 #: the fallback search grows as (2m)^(n-2): beyond this many contacts it is not attempted
 SEARCH_MAX_CONTACTS = 6
+#: the Minkowski value comes from the search first where (2m)^(n-2) is at most this (up to 3
+#: contacts with m <= 8), where it measured 1.1-3x faster than the hull and steadier; the hull
+#: is faster from 4 contacts or m = 12 on, and for the union at every size
+SEARCH_FIRST_PREFIXES = 16
 
 
 class QualityError(ValueError):
@@ -158,10 +162,11 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points)
     Force closure (origin strictly inside) is the same set-wise condition for both models: the
     primitives of the contacts in the case span R^6 and min h > ``FORCE_CLOSURE_REL`` * scale, the
     scale being the largest weight times the largest primitive wrench norm. A case that is not
-    force closure gets 0 for both values. Each value comes from the expanding hull (``hull.py``,
-    at most ``max_points`` points; 0: not used) unless one of its checks fails; the
-    facet-candidate search gives the rest, for up to ``SEARCH_MAX_CONTACTS`` contacts. A case
-    whose value needed the search beyond that is unresolved (its values are left 0).
+    force closure gets 0 for both values. The union values, and the Minkowski values where
+    (2m)^(n-2) > ``SEARCH_FIRST_PREFIXES``, come from the expanding hull (``hull.py``, at most
+    ``max_points`` points; 0: not used) unless one of its checks fails; the facet-candidate
+    search gives the rest, for up to ``SEARCH_MAX_CONTACTS`` contacts. A case whose value
+    needed the search beyond that is unresolved (its values are left 0).
     """
     frames = frames_of(axes, tangents)
     forces = forces_of(frames, mu, m)
@@ -179,9 +184,10 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points)
     q_sum = np.zeros(ncase)
     closed = np.zeros(ncase, np.bool_)
     threshold = np.zeros(ncase)
-    search_sum = np.zeros(ncase, np.bool_)  # the union value still to be searched
     unresolved = np.zeros(ncase, np.bool_)
     searched = []  # the cases the Minkowski value is still to be searched for
+    # the hull for the Minkowski sum except where the search has few prefixes, (2m)^(n-2)
+    hull_first = max_points > 0 and (2.0 * m) ** (n - 2) > SEARCH_FIRST_PREFIXES
     for c in range(ncase):
         if not _full_rank(wrenches, weights[c]):
             continue
@@ -189,26 +195,17 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points)
         for i in range(n):
             top = max(top, weights[c, i])
         threshold[c] = FORCE_CLOSURE_REL * top * largest
-        status, value = hull.FAILED, 0.0
-        if max_points > 0:
+        if hull_first:
             status, value, _ = hull.expand(wrenches, weights[c], threshold[c], max_points)
-        if status == hull.FAILED:
-            if n > SEARCH_MAX_CONTACTS:
-                unresolved[c] = True
-            else:
-                searched.append(c)
-            continue
-        if status == hull.OPEN:
-            continue
-        closed[c] = True
-        q[c] = value
-        status, value, _ = hull.expand(_union_points(wrenches, weights[c]), np.ones(1), 0.0, max_points)
-        if status == hull.DONE:
-            q_sum[c] = value
-        elif n > SEARCH_MAX_CONTACTS:
-            unresolved[c], closed[c], q[c] = True, False, 0.0
+            if status == hull.DONE:
+                closed[c], q[c] = True, value
+                continue
+            if status == hull.OPEN:
+                continue
+        if n > SEARCH_MAX_CONTACTS:
+            unresolved[c] = True
         else:
-            search_sum[c] = True
+            searched.append(c)
     if len(searched) > 0:
         # one candidate set serves every case: scaling a summand keeps its faces and normal fan
         cases = np.array(searched)
@@ -218,9 +215,20 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points)
         for a in range(len(searched)):
             c = cases[a]
             if best[a] > threshold[c]:
-                closed[c] = True
-                q[c] = best[a]
-                search_sum[c] = True
+                closed[c], q[c] = True, best[a]
+    search_sum = np.zeros(ncase, np.bool_)  # the union values still to be searched
+    for c in range(ncase):
+        if not closed[c]:
+            continue
+        status, value = hull.FAILED, 0.0
+        if max_points > 0:  # the hull is the faster for the union at every size measured
+            status, value, _ = hull.expand(_union_points(wrenches, weights[c]), np.ones(1), 0.0, max_points)
+        if status == hull.DONE:
+            q_sum[c] = value
+        elif n > SEARCH_MAX_CONTACTS:
+            unresolved[c], closed[c], q[c] = True, False, 0.0
+        else:
+            search_sum[c] = True
     if search_sum.any():
         union = union_faces(maps, forces, frames, wrenches)  # the tests do not depend on the scales
         for c in range(ncase):
