@@ -7,6 +7,7 @@ Targets (issue 7): metrics at 1 kHz, p50 <= 2 ms, p99 <= 10 ms.
 
 from __future__ import annotations
 
+import os
 import sys
 import tempfile
 import threading
@@ -35,6 +36,12 @@ def rss_mib(pid: int) -> float:
     return float("nan")
 
 
+def cpu_seconds(pid: int) -> float:
+    """User plus system CPU time of a process, all its threads (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def main() -> int:
     router, endpoint = start_router()
     with router, tempfile.TemporaryDirectory() as tmp:
@@ -57,6 +64,7 @@ def main() -> int:
         ) as quality:
             service_status(endpoint, RIG, "quality")
             rss_start = rss_mib(quality.pid)
+            cpu_start, wall_start = cpu_seconds(quality.pid), time.monotonic()
             samples: list[tuple[float, float, float, float]] = []
             lock = threading.Lock()
 
@@ -80,6 +88,7 @@ def main() -> int:
                 time.sleep(0.5)
                 status = client.status("quality")
             rss_end = rss_mib(quality.pid)
+            cpu_share = (cpu_seconds(quality.pid) - cpu_start) / (time.monotonic() - wall_start)
             quality.stop()
     with lock:
         data = np.array(samples)
@@ -112,6 +121,7 @@ def main() -> int:
     per_second = np.bincount(second, weights=missed, minlength=int(DURATION)).astype(int)
     print(f"pipeline: force samples without metrics, by second of the run: {per_second.tolist()}")
     print(f"pipeline: quality service memory {rss_start:.0f} MiB at start, {rss_end:.0f} MiB after the run")
+    print(f"pipeline: quality service CPU {100 * cpu_share:.0f} % of one core, from the first sample to the end")
     counters = status["counters"]
     print(
         f"pipeline: forces received {counters.get('received_forces')}, "
