@@ -14,7 +14,6 @@ import threading
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 
 @dataclass(frozen=True)
@@ -109,6 +108,25 @@ class PoseBuffer(StreamBuffer):
 
     def interpolate(self, v0: np.ndarray, v1: np.ndarray, s: float) -> np.ndarray:
         position = v0[:3] + s * (v1[:3] - v0[:3])
-        rotations = Rotation.from_quat(np.stack([v0[3:], v1[3:]]), scalar_first=True)
-        quat = Slerp([0.0, 1.0], rotations)([s]).as_quat(scalar_first=True)[0]
-        return np.concatenate([position, quat])
+        return np.concatenate([position, slerp(v0[3:], v1[3:], s)])
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
+    """The unit quaternion [w, x, y, z] a fraction s of the way from q0 to q1 along the shorter arc.
+
+    The same rotation as scipy's ``Slerp`` (a test compares them), which takes about 0.2 ms a call
+    (a fifth of a 1 kHz sample's budget; profiled in the quality service). With phi the angle
+    between the 4-vectors, q = (sin((1 - s) phi) q0 + sin(s phi) q1) / sin(phi), written with
+    sinc so that nearly equal rotations lose nothing.
+    """
+    a = np.asarray(q0, dtype=np.float64)
+    b = np.asarray(q1, dtype=np.float64)
+    a = a / np.sqrt(a @ a)
+    b = b / np.sqrt(b @ b)
+    if a @ b < 0.0:
+        b = -b  # the same rotation, on the shorter arc
+    d, e = a - b, a + b
+    phi = 2.0 * np.arctan2(np.sqrt(d @ d), np.sqrt(e @ e))
+    base = np.sinc(phi / np.pi)
+    q = ((1.0 - s) * np.sinc((1.0 - s) * phi / np.pi) / base) * a + (s * np.sinc(s * phi / np.pi) / base) * b
+    return q / np.sqrt(q @ q)

@@ -6,10 +6,10 @@ from collections import deque
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
+from scipy.spatial.transform import Rotation, Slerp
 
 from common.messages import Forces
-from common.sync import PoseBuffer, StreamBuffer
+from common.sync import PoseBuffer, StreamBuffer, slerp
 from services.quality.__main__ import main as quality_main
 from services.quality.config import build_config
 from services.quality.contacts import ContactModel, contacts, invert, pose_matrix
@@ -54,6 +54,24 @@ def test_pose_buffer_slerps() -> None:
     assert value[0] == pytest.approx(1.0)
     angle = Rotation.from_quat(value[3:], scalar_first=True).as_euler("zyx", degrees=True)[0]
     assert angle == pytest.approx(45.0)
+
+
+def test_slerp_and_pose_matrix_equal_scipy() -> None:
+    """The written-out slerp and quaternion matrix give scipy's rotations, also for nearly equal
+    and for opposite-sign quaternions."""
+    rng = np.random.default_rng(6)
+    for k in range(200):
+        r0 = Rotation.random(random_state=rng)
+        step = 10.0 ** -rng.uniform(0, 9) if k % 2 else rng.uniform(0, np.pi)
+        r1 = r0 * Rotation.from_rotvec(step * Rotation.random(random_state=rng).as_rotvec() / np.pi)
+        q0, q1 = r0.as_quat(scalar_first=True), r1.as_quat(scalar_first=True) * (-1.0 if k % 3 else 1.0)
+        s = float(rng.uniform())
+        want = Slerp([0.0, 1.0], Rotation.from_quat(np.stack([q0, q1]), scalar_first=True))([s])[0]
+        got = Rotation.from_quat(slerp(q0, q1, s), scalar_first=True)
+        assert (got.inv() * want).magnitude() < 1e-12
+        np.testing.assert_allclose(pose_matrix([0, 0, 0], 3.0 * q1)[:3, :3], r1.as_matrix(), atol=1e-14)
+    with pytest.raises(ValueError, match="orientation"):
+        pose_matrix([0, 0, 0], [0, 0, 0, 0])
 
 
 def test_contact_states_threshold_and_valid_region() -> None:
