@@ -91,6 +91,7 @@ class QualityPipeline:
         self.svc = svc
         self.config = config
         self.params = config.params
+        self._params_map = (self.params, self.params.to_map())  # the map of the last set's params
         self.joints = StreamBuffer("joints")
         self.pose = PoseBuffer("pose")
         self.hand_pose = PoseBuffer("hand_pose")
@@ -297,12 +298,18 @@ class QualityPipeline:
             "contacts": [contact_map(c) for c in found],
             "fingers": states,
             "overload": forces.overload or {},
-            "params": params.to_map(),
+            "params": self._map_of(params),
             "age": {"joints": ages["joints"], "pose": ages["pose"], "set": time.time() - forces.stamp},
             "compute_time": time.perf_counter() - started,
         }
         self.svc.set_state("running")
         return metrics
+
+    def _map_of(self, params: QualityParams) -> dict[str, Any]:
+        """params.to_map(), made again only when the params change (asdict took 0.05 ms a set)."""
+        if self._params_map[0] is not params:
+            self._params_map = (params, params.to_map())
+        return self._params_map[1]
 
     def run(self) -> None:
         """Score sets on this thread until the service stops (one worker: a second one measured
