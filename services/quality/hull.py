@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import search
 from .jit import kernel, leaf
 
 DONE, OPEN, FAILED = 0, 1, 2  # Q found; the origin is not strictly inside; a check failed
@@ -161,22 +162,13 @@ def _simplex(pool: np.ndarray, pts: np.ndarray, scale: float) -> bool:
 @kernel
 def _simplex_plane(pts: np.ndarray, verts: np.ndarray, other: int, out: np.ndarray) -> None:
     """out = (n, d): the plane through the six points ``verts``, n pointing away from point other."""
-    basis = np.zeros((6, 6))
+    basis = np.zeros((7, 6))  # (the last row is the search's scratch)
     v = np.zeros(6)
     for k in range(1, 6):
         for t in range(6):
             v[t] = pts[verts[k], t] - pts[verts[0], t]
         _orthogonalise(basis, k - 1, v)
-    best, pick = -1.0, 0
-    for axis in range(6):  # complete with the unit axis least in the span
-        res = 1.0
-        for r in range(5):
-            res -= basis[r, axis] * basis[r, axis]
-        if res > best:
-            best, pick = res, axis
-    v[:] = 0.0
-    v[pick] = 1.0
-    _orthogonalise(basis, 5, v)
+    search._complete(basis, 5)
     d = side = 0.0
     for t in range(6):
         d += basis[5, t] * pts[verts[0], t]

@@ -106,7 +106,7 @@ def _full_rank(wrenches: Array, scales: Array) -> bool:
 def _union_case(union, wrenches: Array, scales: Array) -> float:
     """Q'_LRW search for one case: the contacts with s_i > 0, lifted directions (s_i w_ij, -1)."""
     dirs, funcs, counts, face_points = union
-    n, m = wrenches.shape[0], wrenches.shape[1]
+    n = wrenches.shape[0]
     k = 0
     for i in range(n):
         k += scales[i] > 0.0
@@ -114,7 +114,6 @@ def _union_case(union, wrenches: Array, scales: Array) -> float:
     scaled = np.zeros((k, shape[1], shape[2], shape[3], shape[4]))
     tests = np.zeros((k, shape[1], shape[2], shape[3], shape[4]))
     kept = np.zeros((k, 3), np.int64)
-    points = np.zeros((1, k * m, 6))
     a = 0
     for i in range(n):
         s = scales[i]
@@ -124,10 +123,8 @@ def _union_case(union, wrenches: Array, scales: Array) -> float:
         scaled[a, :, :, :, :6] *= s
         tests[a] = funcs[i]
         kept[a] = counts[i]
-        for j in range(m):
-            for d in range(6):
-                points[0, a * m + j, d] = s * wrenches[i, j, d]
         a += 1
+    points = _union_points(wrenches, scales)
     extra = np.zeros((1, 7))
     extra[0, 6] = 1.0  # t >= 0: the facet lies on the far side of the origin
     best = np.full(1, np.inf)
