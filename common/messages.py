@@ -13,6 +13,8 @@ VERSION = 1
 ENCODING = "application/msgpack"
 FINGERS = ("index", "middle", "ring", "thumb")
 N_JOINTS = 16
+_SEQUENCES = (list, tuple)
+_NUMBERS = {int, float}  # exact types: bool, a subclass of int, is refused
 _UNIT_QUAT_TOL = 1e-3  # |q| may differ from 1 by this much (float32 wire formats, rounding)
 
 
@@ -48,6 +50,11 @@ def number(value: Any, name: str) -> float:
 
 def vector(value: Any, name: str, length: int) -> list[float]:
     """A list of ``length`` finite numbers."""
+    # the common case, checked with whole-list builtins (a thousand force samples a second);
+    # anything else goes through the checks below, which name the bad element
+    simple = type(value) in _SEQUENCES and len(value) == length and set(map(type, value)) <= _NUMBERS
+    if simple and all(map(math.isfinite, value)):
+        return list(map(float, value))
     if not isinstance(value, list | tuple):
         raise MessageError(f"{name}: expected a list of {length} numbers, got {type(value).__name__}")
     if len(value) != length:

@@ -10,7 +10,9 @@ so emit at most 120 sets a second, dropping most force samples.
 from __future__ import annotations
 
 import bisect
+import math
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -115,18 +117,29 @@ def slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
     """The unit quaternion [w, x, y, z] a fraction s of the way from q0 to q1 along the shorter arc.
 
     The same rotation as scipy's ``Slerp`` (a test compares them), which takes about 0.2 ms a call
-    (a fifth of a 1 kHz sample's budget; profiled in the quality service). With phi the angle
-    between the 4-vectors, q = (sin((1 - s) phi) q0 + sin(s phi) q1) / sin(phi), written with
-    sinc so that nearly equal rotations lose nothing.
+    (a fifth of a 1 kHz sample's budget; profiled in the quality service); written with floats,
+    as numpy's calls on 4-vectors also cost more than the arithmetic. With phi the angle between
+    the 4-vectors, q = (sin((1 - s) phi) q0 + sin(s phi) q1) / sin(phi), written with
+    sin(x) / x so that nearly equal rotations lose nothing.
     """
-    a = np.asarray(q0, dtype=np.float64)
-    b = np.asarray(q1, dtype=np.float64)
-    a = a / np.sqrt(a @ a)
-    b = b / np.sqrt(b @ b)
-    if a @ b < 0.0:
-        b = -b  # the same rotation, on the shorter arc
-    d, e = a - b, a + b
-    phi = 2.0 * np.arctan2(np.sqrt(d @ d), np.sqrt(e @ e))
-    base = np.sinc(phi / np.pi)
-    q = ((1.0 - s) * np.sinc((1.0 - s) * phi / np.pi) / base) * a + (s * np.sinc(s * phi / np.pi) / base) * b
-    return q / np.sqrt(q @ q)
+    a0, a1, a2, a3 = _unit(q0)
+    b0, b1, b2, b3 = _unit(q1)
+    if a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3 < 0.0:
+        b0, b1, b2, b3 = -b0, -b1, -b2, -b3  # the same rotation, on the shorter arc
+    d = math.sqrt((a0 - b0) ** 2 + (a1 - b1) ** 2 + (a2 - b2) ** 2 + (a3 - b3) ** 2)
+    e = math.sqrt((a0 + b0) ** 2 + (a1 + b1) ** 2 + (a2 + b2) ** 2 + (a3 + b3) ** 2)
+    phi = 2.0 * math.atan2(d, e)
+    base = _sin_over(phi)
+    wa, wb = (1.0 - s) * _sin_over((1.0 - s) * phi) / base, s * _sin_over(s * phi) / base
+    return np.array(_unit((wa * a0 + wb * b0, wa * a1 + wb * b1, wa * a2 + wb * b2, wa * a3 + wb * b3)))
+
+
+def _unit(q: Sequence[float] | np.ndarray) -> tuple[float, float, float, float]:
+    w, x, y, z = (float(c) for c in q)
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    return w / norm, x / norm, y / norm, z / norm
+
+
+def _sin_over(x: float) -> float:
+    """sin(x) / x, 1 at 0."""
+    return math.sin(x) / x if x != 0.0 else 1.0

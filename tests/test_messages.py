@@ -57,6 +57,7 @@ BAD_JOINTS = [
     ("position", {"position": "zeros"}),
     ("position[3]", {"position": [0.0, 0.0, 0.0, float("inf")] + [0.0] * 12}),
     ("position[0]", {"position": ["x"] + [0.0] * 15}),
+    ("position[1]", {"position": [0.0, True] + [0.0] * 14}),  # bool is not a number here
     ("temperature", {"temperature": 5}),
     ("status", {"status": [1, 2]}),
 ]
@@ -85,6 +86,7 @@ def test_bad_forces() -> None:
         ("fingers", {"fingers": {"pinky": [0, 0, 1]}}),
         ("fingers.index", {"fingers": {"index": [0, 1]}}),
         ("fingers.index[2]", {"fingers": {"index": [0, 1, float("nan")]}}),
+        ("fingers.index[0]", {"fingers": {"index": [False, 1, 2]}}),
         ("overload.index", {"overload": {"index": 1}}),
     ]
     for field, change in cases:

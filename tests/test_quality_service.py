@@ -211,6 +211,32 @@ def test_queries_from_a_separate_process(router: str, quality: Proc) -> None:
         assert cli.popen.returncode == 1 and "n: expected an integer" in cli.output()
 
 
+def test_joints_and_pose_are_taken_while_the_forces_are_silent(router: str, quality: Proc) -> None:
+    """The worker waits in the forces channel; the other streams still reach status, status names
+    the silent forces, and the service still stops at once."""
+    with client(router) as session:
+        fake = Fake(session)
+        t0 = time.time()
+        for k in range(5):
+            fake.send(t0 + 0.005 * k)
+            time.sleep(0.01)
+
+        def forces_silent() -> dict | None:
+            fake.send(time.time(), forces=False)
+            status = query_map(session, f"graspq/{RIG}/quality/status", 1.0)[0]
+            return status if "no data on forces" in status["detail"] else None
+
+        status = wait_for(forces_silent, timeout=10)
+        streams = status["streams"]
+        assert streams["forces"]["last_received_s_ago"] > 1.0
+        assert streams["joints"]["last_received_s_ago"] < 0.5
+        assert streams["pose"]["last_received_s_ago"] < 0.5
+        assert "joints" not in status["detail"] and "pose" not in status["detail"]
+    started = time.monotonic()
+    assert quality.stop() == 0, quality.output()
+    assert time.monotonic() - started < 5.0
+
+
 def test_sigterm_ends_the_service_cleanly(router: str, quality: Proc) -> None:
     code = quality.stop()
     assert code == 0, quality.output()

@@ -9,6 +9,7 @@ tracker frame (or is tracked by a second receiver).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -116,27 +117,35 @@ def contacts(
 
     q: (16,) joint angles; forces: finger -> (3,) sensor-frame force; pose: (7,) object pose.
     States: ``contact``, ``no_contact`` (below threshold), ``outside_valid_region``, ``no_data``.
+    The states come from plain floats, and the fingers in contact are turned into the object
+    frame as one batch of arrays (a loop of small numpy calls per finger took a sixth of a 1 kHz
+    sample's budget).
     """
-    sensors = model.sensor_frames(q)  # (4, 4, 4)
-    to_object = object_from_palm(model, pose, palm_in_tracker)
-    found: list[Contact] = []
     states: dict[str, str] = {}
+    used: list[tuple[int, float, list[float]]] = []  # (finger index, |f|, f) of the contacts
     for i, finger in enumerate(FINGERS):
-        if finger not in forces:
+        value = forces.get(finger)
+        if value is None:
             states[finger] = "no_data"
             continue
-        f_sensor = np.asarray(forces[finger], dtype=np.float64)
-        magnitude = float(np.linalg.norm(f_sensor))
-        if magnitude <= model.threshold:
+        x, y, z = (float(c) for c in value)
+        size = math.sqrt(x * x + y * y + z * z)
+        if size <= model.threshold:
             states[finger] = "no_contact"
-            continue
-        direction = f_sensor / magnitude
-        angle = float(np.arccos(np.clip(direction[2], -1.0, 1.0)))
-        if angle > model.max_angle:
+        elif math.acos(max(-1.0, min(1.0, z / size))) > model.max_angle:
             states[finger] = "outside_valid_region"
-            continue
-        frame = to_object @ sensors[i]
-        point = frame[:3, 3] + model.dome_radius * (frame[:3, :3] @ direction)
-        found.append(Contact(finger, point, frame[:3, :3] @ f_sensor, angle))
-        states[finger] = "contact"
+        else:
+            states[finger] = "contact"
+            used.append((i, size, [x, y, z]))
+    if not used:
+        return [], states
+    index = [i for i, _, _ in used]
+    frames = object_from_palm(model, pose, palm_in_tracker) @ model.sensor_frames(q)[index]  # (k, 4, 4)
+    vectors = np.array([(f, [c / size for c in f]) for _, size, f in used])  # (k, 2, 3): f, f / |f|
+    turned = vectors @ frames[:, :3, :3].transpose(0, 2, 1)  # (k, 2, 3), both in the object frame
+    points = frames[:, :3, 3] + model.dome_radius * turned[:, 1]
+    found = [
+        Contact(FINGERS[i], points[k], turned[k, 0], math.acos(max(-1.0, min(1.0, f[2] / size))))
+        for k, (i, size, f) in enumerate(used)
+    ]
     return found, states

@@ -7,6 +7,7 @@ import json
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -23,6 +24,8 @@ from services.quality.score import score
 from services.quality.warm_up import warm_up
 
 STREAMS = ("joints", "forces", "pose")
+CHANNEL = 1024  # samples each input channel holds for the worker (a second of forces at 1 kHz)
+WATCH_PERIOD = 0.1  # s between checks for silent streams
 
 
 @dataclass
@@ -98,15 +101,32 @@ class QualityPipeline:
         self.ring = MetricsRing(config.history)
         self._pending: deque[Forces] = deque(maxlen=config.queue)  # oldest first
         self._recent: deque[Forces] = deque(maxlen=max(1, config.smoothing_window))
-        self._wake = threading.Event()
-        self._lock = threading.Lock()
+        self._inputs: list[tuple[Any, Callable[[zenoh.Sample], None]]] = []  # (channel, decoder)
+        self._forces_sub: zenoh.Subscriber | None = None
+        self._drain_lock = threading.Lock()  # the worker, or the watch while forces are silent
+        self._worker: threading.Thread | None = None
+        self._failure: BaseException | None = None
         self._last_rx: dict[str, float] = {}
         self._ages: dict[str, float | None] = dict.fromkeys(STREAMS)
         self._seq = 0
         self._next_time = 0.0
         self._metrics_pub: zenoh.Publisher | None = None
 
-    # inputs: run on Zenoh's threads, so they only decode and store ----------------------------
+    # inputs: taken from their channels by the worker (``_drain``), so they only decode and store
+    def subscribe(self, session: zenoh.Session) -> None:
+        """Declare the stream subscribers, each with a channel the worker drains (no callbacks:
+        a Python callback per sample on Zenoh's threads took the GIL from the worker 1,500 times
+        a second)."""
+        keys = self.svc.keys
+        streams = [(keys.joints, self.on_joints), (keys.pose, self.on_pose)]
+        if self.config.hand_pose_key:
+            streams.append((self.config.hand_pose_key, self.on_hand_pose))
+        for key, on in streams:
+            sub = self.svc.declare(session.declare_subscriber(key, zenoh.handlers.FifoChannel(CHANNEL)))
+            self._inputs.append((sub.handler, on))
+        forces = session.declare_subscriber(keys.forces, zenoh.handlers.FifoChannel(CHANNEL))
+        self._forces_sub = self.svc.declare(forces)
+
     def _received(self, stream: str, sample: zenoh.Sample, cls: type[Any]) -> Any:
         self.svc.counters.inc("received")
         self.svc.counters.inc(f"received_{stream}")
@@ -142,19 +162,36 @@ class QualityPipeline:
             self._store("hand_pose", self.hand_pose, msg.stamp, msg.seq, value)
 
     def on_forces(self, sample: zenoh.Sample) -> None:
+        """A force sample joins the waiting ones (worker thread only)."""
         msg = self._received("forces", sample, Forces)
         if msg is None:
             return
-        with self._lock:
-            if self._recent and msg.stamp <= self._recent[-1].stamp:
-                reason = "duplicate_forces" if msg.stamp == self._recent[-1].stamp else "late_forces"
-                self.svc.counters.drop(reason, f"stamp {msg.stamp}", self.svc.log)
-                return
-            self._recent.append(msg)
-            if len(self._pending) == self._pending.maxlen:
-                self.svc.counters.inc("coalesced_forces")  # the oldest waiting sample gives way
-            self._pending.append(msg)
-        self._wake.set()
+        if self._recent and msg.stamp <= self._recent[-1].stamp:
+            reason = "duplicate_forces" if msg.stamp == self._recent[-1].stamp else "late_forces"
+            self.svc.counters.drop(reason, f"stamp {msg.stamp}", self.svc.log)
+            return
+        self._recent.append(msg)
+        if len(self._pending) == self._pending.maxlen:
+            self.svc.counters.inc("coalesced_forces")  # the oldest waiting sample gives way
+        self._pending.append(msg)
+
+    def _drain(self) -> None:
+        """Take every sample waiting in the joints, pose (and hand pose) channels, then the forces
+        channel; each loop is bounded by the channel's capacity."""
+        with self._drain_lock:
+            for handler, on in self._inputs:
+                for _ in range(CHANNEL):
+                    sample = handler.try_recv()
+                    if sample is None:
+                        break
+                    on(sample)
+            if self._forces_sub is not None and threading.current_thread() is self._worker:
+                handler = self._forces_sub.handler
+                for _ in range(CHANNEL):
+                    sample = handler.try_recv()
+                    if sample is None:
+                        break
+                    self.on_forces(sample)
 
     def on_params(self, sample: zenoh.Sample) -> None:
         try:
@@ -237,8 +274,7 @@ class QualityPipeline:
     def smoothed(self, newest: Forces) -> dict[str, list[float]]:
         if self.config.smoothing == "none":
             return newest.fingers
-        with self._lock:
-            window = list(self._recent)
+        window = list(self._recent)
         out = {}
         for finger, value in newest.fingers.items():
             rows = np.array([m.fingers[finger] for m in window if finger in m.fingers])
@@ -312,42 +348,71 @@ class QualityPipeline:
         return self._params_map[1]
 
     def run(self) -> None:
-        """Score sets on this thread until the service stops (one worker: a second one measured
-        slower on a 2-core machine that also runs the publishers and the router)."""
+        """Score sets on a worker thread until the service stops; this thread watches for silent
+        streams. One worker: a second one measured slower on a 2-core machine that also runs the
+        publishers and the router."""
         self._metrics_pub = self.svc.publisher(self.svc.keys.metrics)
-        while not self.svc.stop.is_set():
-            forces = self._take()
-            if forces is None:
-                continue
-            try:
-                metrics = self.process(forces)
-            except (ValueError, np.linalg.LinAlgError) as exc:
-                self.svc.counters.drop("quality_error", str(exc), self.svc.log)
-                continue
-            if metrics is not None:
-                self.ring.add(metrics)
-                self.svc.publish(self._metrics_pub, metrics)
+        self._worker = threading.Thread(target=self._work, name="quality-worker", daemon=True)
+        self._worker.start()
+        while not self.svc.wait(WATCH_PERIOD):
+            self._watch()
+        if self._forces_sub is not None:
+            self._forces_sub.undeclare()  # closes the channel, which ends the worker's recv()
+        self._worker.join(10.0)
+        if self._failure is not None:
+            raise self._failure
+
+    def _work(self) -> None:
+        try:
+            while not self.svc.stop.is_set():
+                forces = self._take()
+                if forces is not None:
+                    self._score(forces)
+        except zenoh.ZError:
+            if not self.svc.stop.is_set():
+                raise
+        except BaseException as exc:  # the service must not run on without its worker
+            self._failure = exc
+            self.svc.stop.set()
+
+    def _score(self, forces: Forces) -> None:
+        try:
+            metrics = self.process(forces)
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            self.svc.counters.drop("quality_error", str(exc), self.svc.log)
+            return
+        if metrics is not None:
+            self.ring.add(metrics)
+            assert self._metrics_pub is not None
+            self.svc.publish(self._metrics_pub, metrics)
 
     def _take(self) -> Forces | None:
-        """The next force sample to score once the rate allows one (:func:`next_sample`), else None."""
-        if not self._wake.wait(0.1):
-            self._check_silence()
-            return None
+        """The next force sample to score once the rate allows one (:func:`next_sample`), else
+        None; blocks in the forces channel while no sample waits."""
+        assert self._forces_sub is not None
+        if not self._pending:
+            self.on_forces(self._forces_sub.handler.recv())  # the GIL is released while it waits
+        self._drain()
         interval = 1.0 / self.config.max_rate
-        with self._lock:
-            now = time.monotonic()
-            delay = self._next_time - now
-            if delay <= 0.0:
-                forces, coalesced = next_sample(self._pending, interval)
-                if coalesced:
-                    self.svc.counters.inc("coalesced_forces", coalesced)
-                if not self._pending:
-                    self._wake.clear()
-                if forces is not None:
-                    self._next_time = next_slot(self._next_time, now, interval, self.config.queue)
-                return forces
-        self.svc.wait(delay)
-        return None
+        now = time.monotonic()
+        delay = self._next_time - now
+        if delay > 0.0:
+            self.svc.wait(delay)
+            return None
+        forces, coalesced = next_sample(self._pending, interval)
+        if coalesced:
+            self.svc.counters.inc("coalesced_forces", coalesced)
+        if forces is not None:
+            self._next_time = next_slot(self._next_time, now, interval, self.config.queue)
+        return forces
+
+    def _watch(self) -> None:
+        """Every WATCH_PERIOD: while the forces are silent the worker waits in their channel, so
+        the other streams are taken from theirs here (their status stays current), and status
+        says which streams send nothing."""
+        if time.monotonic() - self._last_rx.get("forces", -1e9) > WATCH_PERIOD:
+            self._drain()
+            self._check_silence()
 
     def _check_silence(self) -> None:
         now = time.monotonic()
@@ -375,11 +440,7 @@ def main(config: QualityConfig) -> int:
         pipeline = QualityPipeline(svc, config)
         keys = svc.keys
         session = svc.session
-        svc.declare(session.declare_subscriber(keys.joints, pipeline.on_joints))
-        svc.declare(session.declare_subscriber(keys.forces, pipeline.on_forces))
-        svc.declare(session.declare_subscriber(keys.pose, pipeline.on_pose))
-        if config.hand_pose_key:
-            svc.declare(session.declare_subscriber(config.hand_pose_key, pipeline.on_hand_pose))
+        pipeline.subscribe(session)
         svc.declare(session.declare_subscriber(keys.of("quality", "params"), pipeline.on_params))
         svc.declare(session.declare_queryable(keys.of("quality", "params"), pipeline.on_params_query))
         svc.declare(session.declare_queryable(keys.of("quality", "latest"), pipeline.on_latest))
