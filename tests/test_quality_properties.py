@@ -147,3 +147,30 @@ def test_reference_point_moves_only_the_torques(mu):
     moved = grasp_quality(p + shift, -p, mu, 6, reference=shift)
     assert close(base.unit.q_lrw, moved.unit.q_lrw)
     assert close(base.unit.q_lrw_sum, moved.unit.q_lrw_sum)
+
+
+def test_the_quick_span_test_never_disagrees_with_the_svd():
+    """``_surely_spans`` may only say yes where the SVD's rank test does: random (N, 6) matrices
+    whose singular values fall from 1 to a ratio of 1e-12..1e-2, around RANK_REL among them, and
+    magnitudes over 12 orders. It spares the SVD wherever the ratio is above 1e-6 (below, the
+    Gram matrix cannot resolve it)."""
+    from services.quality.lrw import _surely_spans
+    from services.quality.tolerances import RANK_REL
+
+    rng = np.random.default_rng(7)
+    clear = 0
+    for k in range(600):
+        rows = int(rng.integers(6, 40))
+        u, _ = np.linalg.qr(rng.normal(size=(rows, 6)))
+        v, _ = np.linalg.qr(rng.normal(size=(6, 6)))
+        ratio = 10.0 ** rng.uniform(-12, -2)
+        sv = np.sort(np.concatenate([[1.0, ratio], 10.0 ** rng.uniform(np.log10(ratio), 0, 4)]))[::-1]
+        a = 10.0 ** rng.uniform(-6, 6) * (u * sv) @ v.T
+        truth = np.linalg.svd(a, compute_uv=False)
+        full = truth[-1] > RANK_REL * truth[0]
+        quick = _surely_spans(np.ascontiguousarray(a))
+        assert full or not quick, (k, truth[-1] / truth[0])
+        if truth[-1] > 1e-6 * truth[0]:
+            assert quick, (k, truth[-1] / truth[0])
+            clear += 1
+    assert clear > 200

@@ -84,7 +84,10 @@ def _run_search(faces, mode, extra, points, weights, best):
 
 @kernel
 def _full_rank(wrenches: Array, scales: Array) -> bool:
-    """True when the primitive wrenches of the contacts with scales > 0 span R^6 (``RANK_REL``)."""
+    """True when the primitive wrenches of the contacts with scales > 0 span R^6: the smallest
+    singular value of their (N, 6) matrix exceeds ``RANK_REL`` times the largest. The SVD decides
+    unless ``_surely_spans`` shows the same at once (every usable grasp: the SVD took a twentieth
+    of a 1 kHz sample)."""
     n, m = wrenches.shape[0], wrenches.shape[1]
     rows = 0
     for i in range(n):
@@ -98,8 +101,58 @@ def _full_rank(wrenches: Array, scales: Array) -> bool:
         if scales[i] > 0.0:
             stacked[r : r + m] = wrenches[i]
             r += m
+    if _surely_spans(stacked):
+        return True
     sv = np.linalg.svd(stacked, full_matrices=False)[1]
     return bool(sv[0] > 0.0 and sv[-1] > RANK_REL * sv[0])
+
+
+@kernel
+def _surely_spans(a: Array) -> bool:
+    """A sufficient test for sigma_min(a) > RANK_REL sigma_max(a), a (N, 6): the Cholesky factor L
+    of G = a^T a gives lambda_min(G) >= 1 / |L^-1|_F^2, and sigma_max(a) <= |a|_F. The rounding of
+    G and of the factorisation (at most (N + 12) eps |a|_F^2 on G, taken four times over) and of
+    L^-1 (a relative 1e-6, above cond(a) eps wherever the test can pass) are subtracted, and the
+    bound must clear twice RANK_REL. False only means "ask the SVD"."""
+    rows = a.shape[0]
+    frob = 0.0
+    for r in range(rows):
+        for t in range(6):
+            frob += a[r, t] * a[r, t]
+    if not frob > 0.0:
+        return False
+    g = np.zeros((6, 6))
+    for p in range(6):
+        for q in range(p + 1):
+            c = 0.0
+            for r in range(rows):
+                c += a[r, p] * a[r, q]
+            g[p, q] = c
+    for j in range(6):  # lower Cholesky factor, in place
+        d = g[j, j]
+        for k in range(j):
+            d -= g[j, k] * g[j, k]
+        if not d > 0.0:
+            return False
+        g[j, j] = np.sqrt(d)
+        for i in range(j + 1, 6):
+            c = g[i, j]
+            for k in range(j):
+                c -= g[i, k] * g[j, k]
+            g[i, j] = c / g[j, j]
+    inv = np.zeros((6, 6))  # L^-1, lower triangular
+    norm = 0.0
+    for j in range(6):
+        inv[j, j] = 1.0 / g[j, j]
+        for i in range(j + 1, 6):
+            c = 0.0
+            for k in range(j, i):
+                c += g[i, k] * inv[k, j]
+            inv[i, j] = -c / g[i, i]
+        for i in range(j, 6):
+            norm += inv[i, j] * inv[i, j]
+    rounding = 4.0 * (rows + 12) * 2.3e-16 * frob
+    return (1.0 - 1e-6) / norm - rounding > (2.0 * RANK_REL) ** 2 * frob
 
 
 @kernel
