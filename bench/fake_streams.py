@@ -29,6 +29,12 @@ FORCES = {
     "ring": [0.0, 0.0, 0.0],
     "thumb": [-0.47, -0.33, 2.8],
 }
+OBJECT = [0.36, -0.05, 0.24]  # the object receiver in the tracker frame (m), axes as the tracker's
+#: sensor noise, so that no sample repeats the last (the service caches kinematics and the object
+#: transform while their inputs hold): potentiometer joints (rad), Fastrak position (m) and angle (rad)
+JOINT_NOISE = 5e-4
+POSITION_NOISE = 5e-5
+ANGLE_NOISE = 1e-4
 
 
 def main() -> int:
@@ -56,9 +62,13 @@ def main() -> int:
                 time.sleep(delay)
             now = time.time()
             if tick % 3 == 0:
-                pubs["hand/joints"].put(Joints(now, tick, Q).encode())
+                joints = list(np.asarray(Q) + rng.normal(0, JOINT_NOISE, 16))
+                pubs["hand/joints"].put(Joints(now, tick, joints).encode())
             if tick % 8 == 0:
-                pubs["tracker/pose"].put(Pose(now, tick, [0.36, -0.05, 0.24], [1.0, 0.0, 0.0, 0.0]).encode())
+                position = list(np.asarray(OBJECT) + rng.normal(0, POSITION_NOISE, 3))
+                turn = rng.normal(0, ANGLE_NOISE, 3)  # a small rotation, as a quaternion
+                orientation = list(np.append(1.0, turn / 2) / np.linalg.norm(np.append(1.0, turn / 2)))
+                pubs["tracker/pose"].put(Pose(now, tick, position, orientation).encode())
             noisy = {f: list(np.asarray(v) + rng.normal(0, 0.02, 3)) for f, v in FORCES.items()}
             # stamped with the capture time, as the tactile driver does (a late read is back-dated
             # by the sample period), so samples sent late after a stall stay 1 ms apart

@@ -90,6 +90,12 @@ def default_mounts() -> dict[str, SensorMount]:
     }
 
 
+def mount_matrices(mounts: Mapping[str, SensorMount] | None = None) -> np.ndarray:
+    """(4, 4, 4): each finger's distal link to sensor frame, the default where ``mounts`` has none."""
+    m = default_mounts() if mounts is None else {**default_mounts(), **mounts}
+    return np.stack([m[name].matrix for name in FINGERS])
+
+
 def mounts_from_config(cfg: Mapping[str, Mapping[str, Sequence[float]]]) -> dict[str, SensorMount]:
     """Mounts from a mapping such as ``{"index": {"xyz": [...], "rpy": [...]}}``; missing fingers
     keep their default. Raises ValueError naming the field on a bad entry."""
@@ -190,7 +196,7 @@ class HandModel:
     # ------------------------------------------------------------ FK
 
     @functools.cached_property
-    def _chain(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def chain(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Constant parts of the FK: joint origins (4, 4, 4, 4), cross-product matrices of the unit
         axes and their squares (4, 4, 3, 3), and the tip offsets (4, 4, 4)."""
         origins = np.array([[joint.origin for joint in finger.joints] for finger in self.fingers])
@@ -211,7 +217,7 @@ class HandModel:
         q = np.asarray(q, dtype=np.float64)
         if q.shape[-1] != N_JOINTS:
             raise ValueError(f"q must have 16 joint angles in its last axis, got shape {q.shape}")
-        origins, kx, kx2, tips = self._chain
+        origins, kx, kx2, tips = self.chain
         angles = q.reshape(*q.shape[:-1], 4, 4)
         s, c = np.sin(angles)[..., None, None], np.cos(angles)[..., None, None]
         local = np.zeros((*angles.shape, 4, 4))
@@ -241,9 +247,7 @@ class HandModel:
 
     def sensor_frames(self, q: np.ndarray, mounts: Mapping[str, SensorMount] | None = None) -> np.ndarray:
         """Fingertip sensor frames (dome centre, sensor axes): (..., 16) -> (..., 4, 4, 4)."""
-        m = default_mounts() if mounts is None else {**default_mounts(), **mounts}
-        mats = np.stack([m[name].matrix for name in FINGERS])  # (4, 4, 4)
-        return self.distal_frames(q) @ mats
+        return self.distal_frames(q) @ mount_matrices(mounts)
 
     def jacobians(self, q: np.ndarray, mounts: Mapping[str, SensorMount] | None = None) -> np.ndarray:
         """Geometric Jacobians of each sensor frame (or tip frame when ``mounts`` is None).

@@ -242,3 +242,17 @@ def test_the_rate_keeps_its_maximum_below_the_force_rate() -> None:
     assert 495 <= len(taken) <= 505
     # after the first few (credit for the idle start: up to a queue of sets at once), one per interval
     assert min(np.diff([stamps[k] for k in taken[6:]])) >= interval * 0.999
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_compiled_sensor_frames_equal_the_kinematics_module(side: str) -> None:
+    """The contact model's one-vector FK gives HandModel.sensor_frames, also with measured mounts."""
+    from common.kinematics import HandModel, SensorMount, default_mounts
+
+    hand = HandModel.for_side(side)
+    mounts = {"index": SensorMount((0.001, -0.002, 0.025), (0.1, -0.05, 0.2)), "thumb": SensorMount((0.0, 0.0, 0.04))}
+    model = ContactModel(hand=hand, mounts={**default_mounts(), **mounts})
+    rng = np.random.default_rng(3)
+    for _ in range(100):
+        q = rng.uniform(hand.lower - 0.2, hand.upper + 0.2)
+        np.testing.assert_allclose(model.sensor_frames(q), hand.sensor_frames(q, mounts), rtol=0, atol=1e-14)

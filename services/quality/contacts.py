@@ -15,8 +15,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.kinematics import HandModel, SensorMount, default_mounts
+from common.kinematics import HandModel, SensorMount, default_mounts, mount_matrices
 from common.messages import FINGERS
+from services.quality.jit import kernel
 
 
 def pose_matrix(position: Sequence[float] | np.ndarray, orientation_wxyz: Sequence[float] | np.ndarray) -> np.ndarray:
@@ -59,6 +60,52 @@ def _latest(cache: dict[bytes, np.ndarray], key: bytes, compute: Callable[[], np
     return value
 
 
+@kernel
+def _sensor_frames(
+    q: np.ndarray, origins: np.ndarray, kx: np.ndarray, kx2: np.ndarray, mounts: np.ndarray
+) -> np.ndarray:
+    """``HandModel.distal_frames(q) @ mounts`` for one joint vector (16,), compiled: the numpy
+    version, written for batches, took 30 us a call, and the joints change at every force sample
+    that falls between two joint samples. Same formulas: each joint's origin times its Rodrigues
+    rotation, I + sin(a) K + (1 - cos(a)) K^2, chained finger by finger (products written out:
+    numba's ``@`` calls BLAS, slow on 4x4)."""
+    out = np.empty((4, 4, 4))
+    rot = np.empty((3, 3))
+    local = np.zeros((4, 4))
+    chain = np.empty((4, 4))
+    for f in range(4):
+        chain[:, :] = 0.0
+        for r in range(4):
+            chain[r, r] = 1.0
+        for j in range(4):
+            s, c = np.sin(q[4 * f + j]), np.cos(q[4 * f + j])
+            for r in range(3):
+                for k in range(3):
+                    rot[r, k] = (1.0 if r == k else 0.0) + s * kx[f, j, r, k] + (1.0 - c) * kx2[f, j, r, k]
+            for r in range(3):
+                for k in range(3):
+                    local[r, k] = (
+                        origins[f, j, r, 0] * rot[0, k]
+                        + origins[f, j, r, 1] * rot[1, k]
+                        + origins[f, j, r, 2] * rot[2, k]
+                    )
+                local[r, 3] = origins[f, j, r, 3]
+            local[3, 3] = 1.0
+            _times(chain, local)
+        _times(chain, mounts[f])
+        out[f] = chain
+    return out
+
+
+@kernel
+def _times(a: np.ndarray, b: np.ndarray) -> None:
+    """a = a @ b for 4x4 homogeneous transforms (last rows 0, 0, 0, 1)."""
+    for r in range(3):
+        x, y, z, w = a[r, 0], a[r, 1], a[r, 2], a[r, 3]
+        for k in range(4):
+            a[r, k] = x * b[0, k] + y * b[1, k] + z * b[2, k] + w * b[3, k]
+
+
 @dataclass
 class ContactModel:
     """Sensor geometry and the frames needed to express contacts on the object.
@@ -77,12 +124,17 @@ class ContactModel:
     palm_in_tracker: np.ndarray = field(default_factory=lambda: np.eye(4))
     _cache: dict[bytes, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
     _placed: dict[bytes, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
+    _mounted: np.ndarray | None = field(default=None, repr=False, compare=False)  # mount_matrices(mounts)
 
     def sensor_frames(self, q: np.ndarray) -> np.ndarray:
         """(4, 4, 4) sensor frames in the palm; the last result is reused while the joints hold
         (forces come at 1 kHz, joints at 333 Hz)."""
         key = np.asarray(q, dtype=np.float64).tobytes()
-        return _latest(self._cache, key, lambda: self.hand.sensor_frames(np.frombuffer(key), self.mounts))
+        if self._mounted is None:
+            self._mounted = mount_matrices(self.mounts)
+        origins, kx, kx2, _ = self.hand.chain
+        mounted = self._mounted
+        return _latest(self._cache, key, lambda: _sensor_frames(np.frombuffer(key), origins, kx, kx2, mounted))
 
 
 @dataclass(frozen=True)
