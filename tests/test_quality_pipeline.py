@@ -255,4 +255,7 @@ def test_compiled_sensor_frames_equal_the_kinematics_module(side: str) -> None:
     rng = np.random.default_rng(3)
     for _ in range(100):
         q = rng.uniform(hand.lower - 0.2, hand.upper + 0.2)
-        np.testing.assert_allclose(model.sensor_frames(q), hand.sensor_frames(q, mounts), rtol=0, atol=1e-14)
+        frames = hand.sensor_frames(q, mounts)
+        np.testing.assert_allclose(model.sensor_frames(q), frames, rtol=0, atol=1e-14)
+        base = pose_matrix(rng.normal(size=3), rng.normal(size=4))
+        np.testing.assert_allclose(model.sensor_frames(q, base), base @ frames, rtol=0, atol=1e-14)

@@ -62,9 +62,9 @@ def _latest(cache: dict[bytes, np.ndarray], key: bytes, compute: Callable[[], np
 
 @kernel
 def _sensor_frames(
-    q: np.ndarray, origins: np.ndarray, kx: np.ndarray, kx2: np.ndarray, mounts: np.ndarray
+    q: np.ndarray, origins: np.ndarray, kx: np.ndarray, kx2: np.ndarray, mounts: np.ndarray, base: np.ndarray
 ) -> np.ndarray:
-    """``HandModel.distal_frames(q) @ mounts`` for one joint vector (16,), compiled: the numpy
+    """``base @ HandModel.distal_frames(q) @ mounts`` for one joint vector (16,), compiled: the numpy
     version, written for batches, took 30 us a call, and the joints change at every force sample
     that falls between two joint samples. Same formulas: each joint's origin times its Rodrigues
     rotation, I + sin(a) K + (1 - cos(a)) K^2, chained finger by finger (products written out:
@@ -74,9 +74,7 @@ def _sensor_frames(
     local = np.zeros((4, 4))
     chain = np.empty((4, 4))
     for f in range(4):
-        chain[:, :] = 0.0
-        for r in range(4):
-            chain[r, r] = 1.0
+        chain[:, :] = base
         for j in range(4):
             s, c = np.sin(q[4 * f + j]), np.cos(q[4 * f + j])
             for r in range(3):
@@ -126,15 +124,17 @@ class ContactModel:
     _placed: dict[bytes, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
     _mounted: np.ndarray | None = field(default=None, repr=False, compare=False)  # mount_matrices(mounts)
 
-    def sensor_frames(self, q: np.ndarray) -> np.ndarray:
-        """(4, 4, 4) sensor frames in the palm; the last result is reused while the joints hold
-        (forces come at 1 kHz, joints at 333 Hz)."""
-        key = np.asarray(q, dtype=np.float64).tobytes()
+    def sensor_frames(self, q: np.ndarray, base: np.ndarray | None = None) -> np.ndarray:
+        """(4, 4, 4) sensor frames in the palm, or in the frame that ``base`` (4x4) takes the palm
+        to; the last result is reused while the joints and base hold."""
+        q = np.ascontiguousarray(q, dtype=np.float64)
+        base = np.eye(4) if base is None else np.ascontiguousarray(base, dtype=np.float64)
+        key = q.tobytes() + base.tobytes()
         if self._mounted is None:
             self._mounted = mount_matrices(self.mounts)
         origins, kx, kx2, _ = self.hand.chain
         mounted = self._mounted
-        return _latest(self._cache, key, lambda: _sensor_frames(np.frombuffer(key), origins, kx, kx2, mounted))
+        return _latest(self._cache, key, lambda: _sensor_frames(q, origins, kx, kx2, mounted, base))
 
 
 @dataclass(frozen=True)
@@ -192,7 +192,7 @@ def contacts(
     if not used:
         return [], states
     index = [i for i, _, _ in used]
-    frames = object_from_palm(model, pose, palm_in_tracker) @ model.sensor_frames(q)[index]  # (k, 4, 4)
+    frames = model.sensor_frames(q, object_from_palm(model, pose, palm_in_tracker))[index]  # (k, 4, 4)
     vectors = np.array([(f, [c / size for c in f]) for _, size, f in used])  # (k, 2, 3): f, f / |f|
     turned = vectors @ frames[:, :3, :3].transpose(0, 2, 1)  # (k, 2, 3), both in the object frame
     points = frames[:, :3, 3] + model.dome_radius * turned[:, 1]

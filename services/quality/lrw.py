@@ -330,18 +330,18 @@ def grasp_quality(
     points = as_rows(positions, -1)
     n = points.shape[0]
     ref = np.zeros(3) if reference is None else np.asarray(reference, dtype=np.float64).reshape(3)
-    cases = [np.ones(n)]
+    weights = np.ones((1 if magnitudes is None else 2, n))  # case A, and case B
     if magnitudes is not None:
-        cases.append(np.asarray(magnitudes, dtype=np.float64).reshape(n))
+        weights[1] = np.asarray(magnitudes, dtype=np.float64).reshape(n)
     q, q_sum, closed, unresolved = _core(
         points, as_rows(axes, n), as_rows(tangents, n), float(mu), int(m), float(rho), np.ascontiguousarray(ref),
-        np.stack(cases), hull.MAX_POINTS if method == "hull" else 0,
+        weights, hull.MAX_POINTS if method == "hull" else 0,
     )  # fmt: skip
     if unresolved.any():
         what = "the expanding hull failed for this grasp and the" if method == "hull" else "the"
         raise QualityError(f"{what} facet-candidate search takes at most {SEARCH_MAX_CONTACTS} contacts, got {n}")
     results = [
         CaseQuality(q_lrw=float(q[c]), q_lrw_sum=float(q_sum[c]), force_closure=bool(closed[c]))
-        for c in range(len(cases))
+        for c in range(len(weights))
     ]
     return GraspQuality(unit=results[0], measured=results[1] if magnitudes is not None else None)
