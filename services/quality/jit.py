@@ -1,7 +1,7 @@
 """The numba settings shared by the compiled quality core (``wrenches``, ``faces``, ``search``, ``lrw``).
 
 No fastmath, so every result is IEEE arithmetic in the order written; the GIL is released, so the
-quality service's Zenoh callbacks keep running while a grasp is scored. Small helpers are plain
+quality service's other threads (queries, status) keep running while a grasp is scored. Small helpers are plain
 kernels too: LLVM inlines them into their callers, and numba's own inlining (``inline="always"``)
 measured slower while it made the first compile up to twice as long. Helpers that allocate
 nothing are ``leaf`` kernels, without reference counting (see ``leaf``).
