@@ -368,11 +368,10 @@ class QualityPipeline:
                 forces = self._take()
                 if forces is not None:
                     self._score(forces)
-        except zenoh.ZError:
-            if not self.svc.stop.is_set():
-                raise
         except BaseException as exc:  # the service must not run on without its worker
-            self._failure = exc
+            closed = isinstance(exc, zenoh.ZError) and self.svc.stop.is_set()  # run() closed the channel
+            if not closed:
+                self._failure = exc
             self.svc.stop.set()
 
     def _score(self, forces: Forces) -> None:

@@ -9,14 +9,22 @@ import time
 
 import numpy as np
 
+from .contacts import ContactModel
+from .evaluate import evaluate
 from .lrw import grasp_quality
 
 
 def warm_up() -> float:
-    """Score one small grasp (both cases); returns the seconds it took."""
+    """Run every compiled path the quality service takes once: score one small grasp (both cases,
+    and through ``evaluate`` with the extra measures) and place the fingertip sensors; returns the
+    seconds it took. A path left out would be compiled in the middle of the first sets (a pipeline
+    bench run showed a second with no metrics, twice, when the sensor frames were)."""
     start = time.monotonic()
     positions = np.array([[0.05, 0.0, 0.0], [-0.025, 0.043, 0.0], [-0.025, -0.043, 0.0]])
     grasp_quality(positions, -positions, 0.5, 6, magnitudes=np.ones(3))
+    contacts = [{"position": list(p), "force": list(-p)} for p in positions]
+    evaluate({"mu": 0.5, "edges": 6, "contacts": contacts, "measures": ["sigma_min", "isotropy"]})
+    ContactModel().sensor_frames(np.zeros(16), np.eye(4))
     return time.monotonic() - start
 
 
