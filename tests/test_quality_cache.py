@@ -56,7 +56,8 @@ for k in range(4):
 forces = {"index": [1.51, 0.66, 0.85], "middle": [1.71, -0.94, 0.82], "thumb": [-0.47, -0.33, 2.8]}
 scored = [pipeline.process(Forces(0.001 + 0.003 * k, k, forces)) for k in range(3)]
 assert all(m is not None and m["unit"]["force_closure"] for m in scored), scored
-grasp = {"mu": 0.4, "edges": 6, "contacts": [{"position": c["position"], "force": c["force"]} for c in scored[-1]["contacts"]]}
+found = [{"position": c["position"], "force": c["force"]} for c in scored[-1]["contacts"]]
+grasp = {"mu": 0.4, "edges": 6, "contacts": found}
 evaluate({**grasp, "measures": ["sigma_min", "isotropy"]})
 after = signatures()
 assert len(before) > 10, before
