@@ -1,7 +1,9 @@
 """Quality pipeline under the rig's rates: forces 1 kHz, joints 333 Hz, pose 120 Hz from another process.
 
-Prints the metrics rate, sample-to-publish latency (force stamp to receipt here) p50/p99, and the
-latency of the first and last second (a growing backlog shows as a rising latency).
+Prints the metrics rate, the latency from the force stamp to the metrics' receipt here (so it
+includes their delivery through the router) p50/p99, the same to the publication (the metrics'
+``age.set``), and the latency of the first and last second (a growing backlog shows as a rising
+latency).
 Targets (issue 7): metrics at 1 kHz, p50 <= 2 ms, p99 <= 10 ms.
 """
 
@@ -47,8 +49,10 @@ def main() -> int:
     with router, tempfile.TemporaryDirectory() as tmp:
         config = Path(tmp) / "quality.yaml"
         settings = {"mu": 0.4, "max_rate": 1000, "contact": {"threshold": 0.2}}
-        if len(sys.argv) > 1:  # e.g. queue=1: any top-level setting, to compare
-            settings.update({k: yaml.safe_load(v) for k, v in (a.split("=", 1) for a in sys.argv[1:])})
+        # e.g. queue=1: any top-level setting, to compare; fingers=4: the ring finger in contact too
+        overrides = {k: yaml.safe_load(v) for k, v in (a.split("=", 1) for a in sys.argv[1:])}
+        fingers = str(overrides.pop("fingers", 3))
+        settings.update(overrides)
         config.write_text(yaml.safe_dump(settings))
         with Proc(
             "-m",
@@ -65,12 +69,13 @@ def main() -> int:
             service_status(endpoint, RIG, "quality")
             rss_start = rss_mib(quality.pid)
             cpu_start, wall_start = cpu_seconds(quality.pid), time.monotonic()
-            samples: list[tuple[float, float, float, float]] = []
+            samples: list[tuple[float, float, float, float, float]] = []
             lock = threading.Lock()
 
             def on_metrics(m: dict) -> None:
                 with lock:
-                    samples.append((time.time(), m["stamp"], m["compute_time"], m["unit"]["force_closure"]))
+                    row = (time.time(), m["stamp"], m["compute_time"], m["unit"]["force_closure"], m["age"]["set"])
+                    samples.append(row)
 
             raw: list[float] = []
 
@@ -81,9 +86,8 @@ def main() -> int:
                 client.subscribe(on_metrics)
                 # baseline in the same run: the force samples themselves, straight to this process
                 client._session.declare_subscriber(f"graspq/{RIG}/tactile/forces", on_forces)
-                with Proc(
-                    "bench/fake_streams.py", "--connect", endpoint, "--rig", RIG, "--duration", str(DURATION)
-                ) as fake:
+                stream = ["--connect", endpoint, "--rig", RIG, "--duration", str(DURATION), "--fingers", fingers]
+                with Proc("bench/fake_streams.py", *stream) as fake:
                     fake.popen.wait(DURATION + 30)
                 time.sleep(0.5)
                 status = client.status("quality")
@@ -99,10 +103,18 @@ def main() -> int:
     t = data[:, 0] - data[0, 0]
     span = t[-1] - t[0]
     first, last = latency[t < 1.0], latency[t > span - 1.0]
-    print(f"pipeline: {len(data)} metrics in {span:.1f} s = {len(data) / span:.0f} Hz (forces sent at 1000 Hz)")
+    print(
+        f"pipeline: {len(data)} metrics in {span:.1f} s = {len(data) / span:.0f} Hz "
+        f"(forces sent at 1000 Hz, {fingers} fingers in contact)"
+    )
     print(
         f"pipeline: latency p50 {np.percentile(latency, 50):.2f} ms, p99 {np.percentile(latency, 99):.2f} ms "
         f"(targets 2 / 10 ms); first second p50 {np.median(first):.2f} ms, last second p50 {np.median(last):.2f} ms"
+    )
+    published = data[:, 4] * 1e3  # the metrics' age.set: force stamp to just before the put
+    print(
+        f"pipeline: stamp to publish (the metrics' age.set) p50 {np.percentile(published, 50):.2f} ms, "
+        f"p99 {np.percentile(published, 99):.2f} ms"
     )
     base = np.asarray(raw) * 1e3
     print(

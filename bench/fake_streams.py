@@ -29,6 +29,8 @@ FORCES = {
     "ring": [0.0, 0.0, 0.0],
     "thumb": [-0.47, -0.33, 2.8],
 }
+#: the ring finger's force for ``--fingers 4`` (66 degrees off its dome's axis), still force closure
+RING = [1.6, -1.2, 0.9]
 OBJECT = [0.36, -0.05, 0.24]  # the object receiver in the tracker frame (m), axes as the tracker's
 #: sensor noise, so that no sample repeats the last (the service caches kinematics and the object
 #: transform while their inputs hold): potentiometer joints (rad), Fastrak position (m) and angle (rad)
@@ -42,7 +44,9 @@ def main() -> int:
     p.add_argument("--connect", required=True)
     p.add_argument("--rig", default="bench")
     p.add_argument("--duration", type=float, default=10.0)
+    p.add_argument("--fingers", type=int, choices=(3, 4), default=3, help="3: the tripod; 4: the ring finger too")
     args = p.parse_args()
+    forces = FORCES if args.fingers == 3 else {**FORCES, "ring": RING}
     enc = zenoh.Encoding(ENCODING)
     block = zenoh.CongestionControl.BLOCK
     with open_session(ZenohOptions(connect=[args.connect])) as session:
@@ -69,7 +73,7 @@ def main() -> int:
                 turn = rng.normal(0, ANGLE_NOISE, 3)  # a small rotation, as a quaternion
                 orientation = list(np.append(1.0, turn / 2) / np.linalg.norm(np.append(1.0, turn / 2)))
                 pubs["tracker/pose"].put(Pose(now, tick, position, orientation).encode())
-            noisy = {f: list(np.asarray(v) + rng.normal(0, 0.02, 3)) for f, v in FORCES.items()}
+            noisy = {f: list(np.asarray(v) + rng.normal(0, 0.02, 3)) for f, v in forces.items()}
             # stamped with the capture time, as the tactile driver does (a late read is back-dated
             # by the sample period), so samples sent late after a stall stay 1 ms apart
             captured = min(wall_start + tick * 0.001, time.time())
