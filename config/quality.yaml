@@ -5,7 +5,7 @@ rho: 1.0           # torque scale, 1/m
 measures: []       # extra measures on every set: sigma_min, volume, isotropy (slower)
 max_age: 0.05      # s: joints and pose must be this close to the force stamp
 max_rate: 100      # Hz: metrics published at most this often (up to the 1 kHz force rate)
-queue: 4           # force samples that may wait while a set is scored (see docs/quality-service.md)
+queue: 4           # force samples that may wait while a set is scored; 1-2 for four fingers at 1 kHz (docs/quality-service.md)
 history: 1000      # metrics kept in memory for history queries
 smoothing: none    # none | mean | median over the last smoothing_window force samples
 smoothing_window: 5
