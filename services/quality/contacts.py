@@ -174,7 +174,7 @@ def contacts(
     sample's budget).
     """
     states: dict[str, str] = {}
-    used: list[tuple[int, float, list[float]]] = []  # (finger index, |f|, f) of the contacts
+    used: list[tuple[int, float, float, list[float]]] = []  # (finger index, |f|, angle, f) of the contacts
     for i, finger in enumerate(FINGERS):
         value = forces.get(finger)
         if value is None:
@@ -184,20 +184,19 @@ def contacts(
         size = math.sqrt(x * x + y * y + z * z)
         if size <= model.threshold:
             states[finger] = "no_contact"
-        elif math.acos(max(-1.0, min(1.0, z / size))) > model.max_angle:
+            continue
+        angle = math.acos(max(-1.0, min(1.0, z / size)))  # from the sensor's +z
+        if angle > model.max_angle:
             states[finger] = "outside_valid_region"
         else:
             states[finger] = "contact"
-            used.append((i, size, [x, y, z]))
+            used.append((i, size, angle, [x, y, z]))
     if not used:
         return [], states
-    index = [i for i, _, _ in used]
+    index = [i for i, _, _, _ in used]
     frames = model.sensor_frames(q, object_from_palm(model, pose, palm_in_tracker))[index]  # (k, 4, 4)
-    vectors = np.array([(f, [c / size for c in f]) for _, size, f in used])  # (k, 2, 3): f, f / |f|
+    vectors = np.array([(f, [c / size for c in f]) for _, size, _, f in used])  # (k, 2, 3): f, f / |f|
     turned = vectors @ frames[:, :3, :3].transpose(0, 2, 1)  # (k, 2, 3), both in the object frame
     points = frames[:, :3, 3] + model.dome_radius * turned[:, 1]
-    found = [
-        Contact(FINGERS[i], points[k], turned[k, 0], math.acos(max(-1.0, min(1.0, f[2] / size))))
-        for k, (i, size, f) in enumerate(used)
-    ]
+    found = [Contact(FINGERS[i], points[k], turned[k, 0], angle) for k, (i, _, angle, _) in enumerate(used)]
     return found, states

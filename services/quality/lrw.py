@@ -113,7 +113,8 @@ def _surely_spans(a: Array) -> bool:
     of G = a^T a gives lambda_min(G) >= 1 / |L^-1|_F^2, and sigma_max(a) <= |a|_F. The rounding of
     G and of the factorisation (at most (N + 12) eps |a|_F^2 on G, taken four times over) and of
     L^-1 (a relative 1e-6, above cond(a) eps wherever the test can pass) are subtracted, and the
-    bound must clear twice RANK_REL. False only means "ask the SVD"."""
+    bound must clear twice RANK_REL. False only means "ask the SVD". Written out rather than with
+    np.linalg.cholesky: the cost of the SVD was LAPACK's overhead per call, not its arithmetic."""
     rows = a.shape[0]
     frob = 0.0
     for r in range(rows):
