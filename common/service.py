@@ -49,11 +49,11 @@ class Counters:
         with self._lock:
             self._counts[name] += n
 
-    def drop(self, reason: str, detail: str = "", logger: logging.Logger | None = None) -> None:
-        """Count a dropped input; log it at most once a second per reason (one line per burst)."""
+    def drop(self, reason: str, detail: str = "", logger: logging.Logger | None = None, n: int = 1) -> None:
+        """Count ``n`` dropped inputs; log at most once a second per reason (one line per burst)."""
         now = time.monotonic()
         with self._lock:
-            self._dropped[reason] += 1
+            self._dropped[reason] += n
             count = self._dropped[reason]
             quiet = now - self._last_warn.get(reason, -1e9) < 1.0
             if not quiet:
@@ -95,6 +95,7 @@ class Service:
         self.log = logging.getLogger(f"graspq.{name}")
         self._state = "starting"
         self._detail = ""
+        self._detail_logged = -1e9  # monotonic time the state was last logged
         self._device: dict[str, Any] = {}
         self._extra: dict[str, Callable[[], Any]] = {}
         self._started = time.monotonic()
@@ -195,9 +196,15 @@ class Service:
 
     # status ---------------------------------------------------------------------------
     def set_state(self, state: str, detail: str = "") -> None:
+        """Set the state reported by status; logged when it changes, and when only its detail
+        changes at most once a second (a stale stream's age changes with every sample)."""
+        now = time.monotonic()
         with self._lock:
-            changed = (state, detail) != (self._state, self._detail)
+            new_state = state != self._state
+            changed = new_state or (detail != self._detail and now - self._detail_logged >= 1.0)
             self._state, self._detail = state, detail
+            if changed:
+                self._detail_logged = now
         if changed:
             level = logging.WARNING if state in ("degraded", "error") else logging.INFO
             self.log.log(level, "state %s%s", state, f": {detail}" if detail else "")

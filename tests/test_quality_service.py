@@ -237,6 +237,46 @@ def test_joints_and_pose_are_taken_while_the_forces_are_silent(router: str, qual
     assert time.monotonic() - started < 5.0
 
 
+def test_queries_are_answered_while_a_set_takes_seconds(router: str, tmp_path: Path) -> None:
+    """With the volume measure on four contacts a set takes seconds: the force samples that
+    arrive meanwhile overflow their channel, and the service must still answer queries (a FIFO
+    channel would block Zenoh's receive thread), then count what it missed."""
+    config = tmp_path / "slow.yaml"
+    settings = {"mu": MU, "max_rate": 1000, "measures": ["volume"], "contact": {"threshold": 0.2}}
+    config.write_text(yaml.safe_dump(settings))
+    four = {**FORCES, "ring": [1.0, 1.2, 0.8]}
+    with Proc("-m", "services.quality", "--connect", router, "--rig", RIG, "--config", str(config)) as proc:
+        service_status(router, RIG, "quality")
+        with client(router) as session:
+            fake = Fake(session)
+            t0 = time.time()
+            for k in range(3):
+                fake.send(t0 + 0.003 * k)
+            slowest = 0.0
+            seq = fake.seq  # forces go on from the last one sent: any gap is a loss
+            for k in range(1500):  # 1.5 s of forces at about 1 kHz, more than the channel holds
+                now = time.time()
+                if k % 3 == 0:
+                    fake.pubs["joints"].put(Joints(now, k, list(Q)).encode())
+                    fake.pubs["pose"].put(Pose(now, k, OBJ_POS, OBJ_QUAT).encode())
+                seq += 1
+                fake.pubs["forces"].put(Forces(now + 0.001, seq, four).encode())
+                if k % 300 == 0:
+                    started = time.monotonic()
+                    query_map(session, f"graspq/{RIG}/quality/status", 5.0)
+                    slowest = max(slowest, time.monotonic() - started)
+                time.sleep(0.001)
+
+            def missed() -> dict | None:
+                status = query_map(session, f"graspq/{RIG}/quality/status", 5.0)[0]
+                return status if status["counters"]["dropped"].get("missing_forces", 0) > 100 else None
+
+            status = wait_for(missed, timeout=60)
+        assert slowest < 1.0, slowest
+        assert status["counters"]["dropped"]["missing_forces"] < 1500
+        assert proc.stop() == 0, proc.output()
+
+
 def test_sigterm_ends_the_service_cleanly(router: str, quality: Proc) -> None:
     code = quality.stop()
     assert code == 0, quality.output()

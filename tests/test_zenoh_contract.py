@@ -123,3 +123,19 @@ def test_device_queries_refuse_wildcards(router: str) -> None:
     assert calls == [key]
     assert replies and all(r.err is not None for r in replies)
     assert "exact key" in replies[0].err.payload.to_string()
+
+
+def test_state_logs_each_change_of_state_and_its_detail_at_most_once_a_second(caplog) -> None:
+    """A stale stream's detail changes with every sample (its age): one log line, not 1,000 a second."""
+    import logging
+
+    svc = Service("quality", ServiceConfig())
+    with caplog.at_level(logging.INFO, logger="graspq.quality"):
+        for k in range(200):
+            svc.set_state("stale", f"joints stale ({0.06 + 0.001 * k:.3f} s old)")
+        svc.set_state("running")
+        svc.set_state("stale", "pose stale (0.100 s old)")
+    lines = [r.getMessage() for r in caplog.records]
+    first = "state stale: joints stale (0.060 s old)"
+    assert lines == [first, "state running", "state stale: pose stale (0.100 s old)"]
+    assert svc.status()["detail"] == "pose stale (0.100 s old)"  # status always has the newest

@@ -25,6 +25,9 @@ from services.quality.warm_up import warm_up
 
 STREAMS = ("joints", "forces", "pose")
 CHANNEL = 1024  # samples each input channel holds for the worker (a second of forces at 1 kHz)
+#: the longest gap in the forces' seq counted as samples missing; a longer one is a restarted
+#: publisher (its seq starts again), not a loss
+MAX_SEQ_GAP = 100_000
 WATCH_PERIOD = 0.1  # s between checks for silent streams
 
 
@@ -116,15 +119,18 @@ class QualityPipeline:
     def subscribe(self, session: zenoh.Session) -> None:
         """Declare the stream subscribers, each with a channel the worker drains (no callbacks:
         a Python callback per sample on Zenoh's threads took the GIL from the worker 1,500 times
-        a second)."""
+        a second). Ring channels: when a set takes longer than a channel's worth of samples (the
+        volume measure of four contacts takes seconds), the oldest samples give way, where a FIFO
+        channel would block Zenoh's receive thread and with it every query of the service. Force
+        samples lost so show as gaps in their seq (``missing_forces``)."""
         keys = self.svc.keys
         streams = [(keys.joints, self.on_joints), (keys.pose, self.on_pose)]
         if self.config.hand_pose_key:
             streams.append((self.config.hand_pose_key, self.on_hand_pose))
         for key, on in streams:
-            sub = self.svc.declare(session.declare_subscriber(key, zenoh.handlers.FifoChannel(CHANNEL)))
+            sub = self.svc.declare(session.declare_subscriber(key, zenoh.handlers.RingChannel(CHANNEL)))
             self._inputs.append((sub.handler, on))
-        forces = session.declare_subscriber(keys.forces, zenoh.handlers.FifoChannel(CHANNEL))
+        forces = session.declare_subscriber(keys.forces, zenoh.handlers.RingChannel(CHANNEL))
         self._forces_sub = self.svc.declare(forces)
 
     def _received(self, stream: str, sample: zenoh.Sample, cls: type[Any]) -> Any:
@@ -170,6 +176,9 @@ class QualityPipeline:
             reason = "duplicate_forces" if msg.stamp == self._recent[-1].stamp else "late_forces"
             self.svc.counters.drop(reason, f"stamp {msg.stamp}", self.svc.log)
             return
+        if self._recent and 1 < msg.seq - self._recent[-1].seq <= MAX_SEQ_GAP:
+            gap = msg.seq - self._recent[-1].seq - 1  # lost on the way: network, publisher or channel
+            self.svc.counters.drop("missing_forces", f"seq {self._recent[-1].seq} then {msg.seq}", self.svc.log, gap)
         self._recent.append(msg)
         if len(self._pending) == self._pending.maxlen:
             self.svc.counters.inc("coalesced_forces")  # the oldest waiting sample gives way
