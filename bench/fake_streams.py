@@ -70,8 +70,8 @@ def main() -> int:
                 pubs["hand/joints"].put(Joints(now, tick, joints).encode())
             if tick % 8 == 0:
                 position = list(np.asarray(OBJECT) + rng.normal(0, POSITION_NOISE, 3))
-                turn = rng.normal(0, ANGLE_NOISE, 3)  # a small rotation, as a quaternion
-                orientation = list(np.append(1.0, turn / 2) / np.linalg.norm(np.append(1.0, turn / 2)))
+                turn = np.append(1.0, rng.normal(0, ANGLE_NOISE / 2, 3))  # a small rotation, as a quaternion
+                orientation = list(turn / np.linalg.norm(turn))
                 pubs["tracker/pose"].put(Pose(now, tick, position, orientation).encode())
             noisy = {f: list(np.asarray(v) + rng.normal(0, 0.02, 3)) for f, v in forces.items()}
             # stamped with the capture time, as the tactile driver does (a late read is back-dated

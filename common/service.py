@@ -200,8 +200,7 @@ class Service:
         changes at most once a second (a stale stream's age changes with every sample)."""
         now = time.monotonic()
         with self._lock:
-            new_state = state != self._state
-            changed = new_state or (detail != self._detail and now - self._detail_logged >= 1.0)
+            changed = state != self._state or (detail != self._detail and now - self._detail_logged >= 1.0)
             self._state, self._detail = state, detail
             if changed:
                 self._detail_logged = now

@@ -96,6 +96,15 @@ class Fake:
         if forces:
             self.pubs["forces"].put(Forces(stamp + 0.001, self.seq, FORCES).encode())
 
+    def start(self, sets: int, step: float) -> float:
+        """Send ``sets`` full sets ``step`` s apart (stamps from now, 10 ms between sends), so
+        the service has formed sets; returns the first stamp."""
+        t0 = time.time()
+        for k in range(sets):
+            self.send(t0 + step * k)
+            time.sleep(0.01)
+        return t0
+
     def raw(self, stream: str, payload: bytes) -> None:
         self.pubs[stream].put(payload)
 
@@ -135,10 +144,7 @@ def test_metrics_equal_evaluate_on_true_contacts(router: str, quality: Proc) -> 
 def test_stale_pose_stops_metrics_and_status_names_it(router: str, quality: Proc) -> None:
     with client(router) as session:
         fake = Fake(session)
-        t0 = time.time()
-        for k in range(5):
-            fake.send(t0 + 0.005 * k)
-            time.sleep(0.01)
+        t0 = fake.start(5, 0.005)
         # then pose stops: forces and joints go on for 0.3 s
         for k in range(30):
             fake.send(t0 + 0.03 + 0.01 * k, pose=False)
@@ -216,10 +222,7 @@ def test_joints_and_pose_are_taken_while_the_forces_are_silent(router: str, qual
     the silent forces, and the service still stops at once."""
     with client(router) as session:
         fake = Fake(session)
-        t0 = time.time()
-        for k in range(5):
-            fake.send(t0 + 0.005 * k)
-            time.sleep(0.01)
+        fake.start(5, 0.005)
 
         def forces_silent() -> dict | None:
             fake.send(time.time(), forces=False)
@@ -249,9 +252,7 @@ def test_queries_are_answered_while_a_set_takes_seconds(router: str, tmp_path: P
         service_status(router, RIG, "quality")
         with client(router) as session:
             fake = Fake(session)
-            t0 = time.time()
-            for k in range(3):
-                fake.send(t0 + 0.003 * k)
+            fake.start(3, 0.003)
             slowest = 0.0
             seq = fake.seq  # forces go on from the last one sent: any gap is a loss
             for k in range(1500):  # 1.5 s of forces at about 1 kHz, more than the channel holds

@@ -49,7 +49,7 @@ def score(contacts: Sequence[Contact], params: QualityParams, reference: Sequenc
         params.edges,
         params.rho,
         np.asarray(reference, dtype=np.float64),
-        np.sqrt(np.einsum("ij,ij->i", forces, forces)),
+        np.linalg.norm(forces, axis=1),
     )
     measured = result.measured.as_dict() if result.measured is not None else None
     return {"unit": result.unit.as_dict(), "measured": measured}

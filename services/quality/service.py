@@ -184,23 +184,20 @@ class QualityPipeline:
             self.svc.counters.inc("coalesced_forces")  # the oldest waiting sample gives way
         self._pending.append(msg)
 
-    def _drain(self) -> None:
-        """Take every sample waiting in the joints, pose (and hand pose) channels, then the forces
-        channel; each loop is bounded by the channel's capacity."""
+    def _drain(self, forces: bool) -> None:
+        """Take every sample waiting in the joints, pose (and hand pose) channels, and with
+        ``forces`` (the worker only) then in the forces channel; each loop is bounded by the
+        channel's capacity."""
+        inputs = list(self._inputs)
+        if forces and self._forces_sub is not None:
+            inputs.append((self._forces_sub.handler, self.on_forces))
         with self._drain_lock:
-            for handler, on in self._inputs:
+            for handler, on in inputs:
                 for _ in range(CHANNEL):
                     sample = handler.try_recv()
                     if sample is None:
                         break
                     on(sample)
-            if self._forces_sub is not None and threading.current_thread() is self._worker:
-                handler = self._forces_sub.handler
-                for _ in range(CHANNEL):
-                    sample = handler.try_recv()
-                    if sample is None:
-                        break
-                    self.on_forces(sample)
 
     def on_params(self, sample: zenoh.Sample) -> None:
         try:
@@ -400,7 +397,7 @@ class QualityPipeline:
         assert self._forces_sub is not None
         if not self._pending:
             self.on_forces(self._forces_sub.handler.recv())  # the GIL is released while it waits
-        self._drain()
+        self._drain(forces=True)
         interval = 1.0 / self.config.max_rate
         now = time.monotonic()
         delay = self._next_time - now
@@ -419,7 +416,7 @@ class QualityPipeline:
         the other streams are taken from theirs here (their status stays current), and status
         says which streams send nothing."""
         if time.monotonic() - self._last_rx.get("forces", -1e9) > WATCH_PERIOD:
-            self._drain()
+            self._drain(forces=False)
             self._check_silence()
 
     def _check_silence(self) -> None:

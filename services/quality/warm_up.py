@@ -1,4 +1,4 @@
-"""Compile the quality core ahead of use (about 30 s in a fresh checkout, then cached in
+"""Compile the quality core ahead of use (about 40 s in a fresh checkout, then cached in
 ``services/quality/__pycache__``): ``python -m services.quality.warm_up``. ``make run`` runs it before
 the rig starts, the quality service before it announces itself, the tests before the first test."""
 
