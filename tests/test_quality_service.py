@@ -17,6 +17,7 @@ from common.kinematics import HandModel
 from common.messages import ENCODING, FINGERS, Forces, Joints, Pose
 from services.quality import evaluate
 from services.quality.contacts import invert, pose_matrix
+from services.quality.service import CHANNEL
 from tests.helpers import Proc, client, query_map, service_status, wait_for
 
 pytestmark = pytest.mark.timeout(90)
@@ -241,40 +242,49 @@ def test_joints_and_pose_are_taken_while_the_forces_are_silent(router: str, qual
 
 
 def test_queries_are_answered_while_a_set_takes_seconds(router: str, tmp_path: Path) -> None:
-    """With the volume measure on four contacts a set takes seconds: the force samples that
-    arrive meanwhile overflow their channel, and the service must still answer queries (a FIFO
-    channel would block Zenoh's receive thread), then count what it missed."""
+    """With the volume measure on four contacts a set takes seconds: a burst of force samples
+    sent meanwhile overflows their channel, and the service must still answer queries (a FIFO
+    channel would block Zenoh's receive thread until the set ends), then count what it missed."""
     config = tmp_path / "slow.yaml"
     settings = {"mu": MU, "max_rate": 1000, "measures": ["volume"], "contact": {"threshold": 0.2}}
     config.write_text(yaml.safe_dump(settings))
     four = {**FORCES, "ring": [1.0, 1.2, 0.8]}
+    burst = 3 * CHANNEL  # force samples sent while the slow set runs: the channel keeps the newest
     with Proc("-m", "services.quality", "--connect", router, "--rig", RIG, "--config", str(config)) as proc:
         service_status(router, RIG, "quality")
-        with client(router) as session:
+        with client(router) as session, Client(RIG, [router]) as c:
+            got: list[dict] = []
+            c.subscribe(got.append)
             fake = Fake(session)
             fake.start(3, 0.003)
+            t0 = time.time()
+            fake.pubs["joints"].put(Joints(t0, fake.seq + 1, list(Q)).encode())
+            fake.pubs["pose"].put(Pose(t0, fake.seq + 1, OBJ_POS, OBJ_QUAT).encode())
+            fake.pubs["forces"].put(Forces(t0 + 0.001, fake.seq + 1, four).encode())
+            time.sleep(0.3)  # the four-contact set has started
+            seq = fake.seq + 1  # forces go on from the last one sent: any gap is a loss
             slowest = 0.0
-            seq = fake.seq  # forces go on from the last one sent: any gap is a loss
-            for k in range(1500):  # 1.5 s of forces at about 1 kHz, more than the channel holds
-                now = time.time()
+            for k in range(burst):
+                stamp = t0 + 0.3 + 1e-5 * k
                 if k % 3 == 0:
-                    fake.pubs["joints"].put(Joints(now, k, list(Q)).encode())
-                    fake.pubs["pose"].put(Pose(now, k, OBJ_POS, OBJ_QUAT).encode())
+                    fake.pubs["joints"].put(Joints(stamp, seq + 1, list(Q)).encode())
+                    fake.pubs["pose"].put(Pose(stamp, seq + 1, OBJ_POS, OBJ_QUAT).encode())
                 seq += 1
-                fake.pubs["forces"].put(Forces(now + 0.001, seq, four).encode())
-                if k % 300 == 0:
+                fake.pubs["forces"].put(Forces(stamp + 0.001, seq, four).encode())
+                if k % 500 == 499:
                     started = time.monotonic()
                     query_map(session, f"graspq/{RIG}/quality/status", 5.0)
                     slowest = max(slowest, time.monotonic() - started)
-                time.sleep(0.001)
 
             def missed() -> dict | None:
                 status = query_map(session, f"graspq/{RIG}/quality/status", 5.0)[0]
-                return status if status["counters"]["dropped"].get("missing_forces", 0) > 100 else None
+                return status if status["counters"]["dropped"].get("missing_forces", 0) > CHANNEL else None
 
             status = wait_for(missed, timeout=60)
-        assert slowest < 1.0, slowest
-        assert status["counters"]["dropped"]["missing_forces"] < 1500
+            slow = wait_for(lambda: [m for m in got if len(m["contacts"]) == 4], timeout=60)[0]
+        assert slow["compute_time"] > 1.0, slow["compute_time"]  # the test's premise
+        assert slowest < 0.5, slowest
+        assert status["counters"]["dropped"]["missing_forces"] <= burst
         assert proc.stop() == 0, proc.output()
 
 
