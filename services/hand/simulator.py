@@ -89,6 +89,7 @@ class AllegroSimulator:
         self._temp = np.full(16, AMBIENT_C)
         self._extra_heat = np.zeros(16)
         self.servo_on = False
+        self.clock = 0.0  # s of simulated time: the sum of every physics step
         self.periods = (0, 0, 0, 0)  # ms: position, imu, temperature, status
         self.silent = False
         self.drop_rate = 0.0
@@ -181,6 +182,7 @@ class AllegroSimulator:
                 q_new = allowed
             qd[hit] = 0.0
             self._q, self._qd = q_new, qd
+            self.clock += dt
             load = np.abs(tau_nm) / NM_AT_FULL_SCALE
             target = AMBIENT_C + HEAT_C_AT_FULL_SCALE * load + self._extra_heat
             self._temp += (target - self._temp) * min(1.0, dt / THERMAL_TAU_S)

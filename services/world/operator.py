@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -19,6 +20,10 @@ from common.messages import MessageError, Metrics, unpack_map
 from services.world.scenario import Grasp, Scenario
 
 log = logging.getLogger("graspq.operator")
+#: a wait of t s of the world's clock gives up when that clock has not advanced t s after
+#: STALL_FACTOR * t + STALL_SLACK s of wall time (the simulator stalled or the host is swamped)
+STALL_FACTOR = 10.0
+STALL_SLACK = 5.0
 CASES = ("unit", "measured")
 VALUES = ("q_lrw", "q_lrw_sum")
 
@@ -41,6 +46,7 @@ class Collector:
         self._lock = threading.Lock()
         self._record: GraspRecord | None = None
         self.latest: dict[str, Any] | None = None
+        self.clock: float | None = None  # the world's clock, s, from the newest truth sample
         self.subs = [
             session.declare_subscriber(keys.metrics, self._on_metrics),
             session.declare_subscriber(keys.of("sim", "truth"), self._on_truth),
@@ -62,6 +68,9 @@ class Collector:
         except MessageError:
             return
         with self._lock:
+            clock = truth.get("clock")
+            if isinstance(clock, (int, float)) and not isinstance(clock, bool):
+                self.clock = float(clock)
             if self._record is not None:
                 self._record.truth.append(truth)
 
@@ -105,9 +114,34 @@ class Operator:
             raise RuntimeError("quality/params: no reply (is the quality service up?)")
         return dict(replies[0])
 
+    def wait_world(self, wait: Callable[[float], bool], seconds: float) -> bool:
+        """Wait ``seconds`` on the wall clock and on the world's (the hand simulator's, from the
+        truth stream); True to abort. A busy host slows the simulated hand down (each position
+        set is one stream period of its time), so a wall-clock wait alone would hold a grasp that
+        is still closing. Without a truth stream only the wall clock counts. Raises RuntimeError
+        when the world's clock stalls (``STALL_FACTOR``)."""
+        start = self.collector.clock
+        if wait(seconds):
+            return True
+        if start is None:
+            return False
+        began = time.monotonic() - seconds
+        limit = began + STALL_FACTOR * seconds + STALL_SLACK
+        while (advanced := (self.collector.clock or start) - start) < seconds:
+            if time.monotonic() > limit:
+                raise RuntimeError(
+                    f"the simulated hand's clock advanced {advanced:.2f} s in {time.monotonic() - began:.1f} s "
+                    f"(waiting for {seconds} s of it): the simulator stalled or the host is too busy"
+                )
+            if wait(0.05):
+                return True
+        if time.monotonic() - began > 1.5 * seconds:
+            log.info("waited %.2f s for %.2f s of the simulated hand's time", time.monotonic() - began, seconds)
+        return False
+
     def open_hand(self, wait: Callable[[float], bool]) -> bool:
         self.put_json(self.keys.of("hand", "target"), {"pose": self.scenario.open_pose})
-        return wait(self.scenario.open_time)
+        return self.wait_world(wait, self.scenario.open_time)
 
     def run(
         self,
@@ -132,11 +166,11 @@ class Operator:
                 notify(i, grasp, "closing")
                 target = [float(x) for x in grasp.target]
                 self.put_json(self.keys.of("hand", "target"), target)
-                if wait(self.scenario.settle):
+                if self.wait_world(wait, self.scenario.settle):
                     return self.records
                 notify(i, grasp, "holding")
                 self.collector.open(record)
-                aborted = wait(self.hold)
+                aborted = self.wait_world(wait, self.hold)
                 self.collector.open(None)
                 if aborted:
                     return self.records

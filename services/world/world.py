@@ -124,6 +124,7 @@ class World:
                 for c in contacts
             ],
             "in_contact": {f: f in touching for f in FINGERS},
+            "clock": self.hand.clock,
         }
 
     def close(self) -> None:
