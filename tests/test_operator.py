@@ -75,12 +75,14 @@ def test_a_slow_world_clock_lengthens_the_wait(world: tuple[zenoh.Session, Opera
         truth.thread.join(5)
 
 
-def test_a_stalled_world_clock_stops_the_run(world: tuple[zenoh.Session, Operator], monkeypatch) -> None:
+def test_a_stalled_world_clock_stops_the_run(
+    world: tuple[zenoh.Session, Operator], monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setattr(op, "STALL_SLACK", 0.5)
     session, operator = world
     truth = run_truth(session, operator, rate=0.0)
     try:
-        with pytest.raises(RuntimeError, match="clock advanced 0.00 s"):
+        with pytest.raises(RuntimeError, match=r"clock advanced 0\.00 s"):
             operator.wait_world(sleep, 0.1)
     finally:
         truth.stop.set()
