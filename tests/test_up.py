@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from services.world.rig import NICE, ROOT, Rig
+from services.world.scenario import load as load_scenario
 from tests.helpers import Proc, free_port
 
 pytestmark = pytest.mark.timeout(180)
@@ -83,3 +85,19 @@ def test_bad_flags_name_the_field() -> None:
         with Proc("-m", "services.world.up", *flags) as up:
             code = up.popen.wait(30)
         assert code == 2 and field in up.output()
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="raising a priority needs root")
+def test_the_control_loop_runs_at_a_raised_priority(tmp_path: Path) -> None:
+    """The world (the hand's stand-in) and the hand service get the CPU before the others."""
+    scenario = load_scenario(str(ROOT / "config/scenarios/paper.yaml"))
+    rig = Rig(None, scenario, f"nice{os.getpid()}", free_port(), tmp_path)
+    try:
+        wait = ("-c", "import time; time.sleep(30)")
+        hand, quality = rig._spawn("hand", *wait), rig._spawn("quality", *wait)
+        own = os.getpriority(os.PRIO_PROCESS, 0)
+        assert os.getpriority(os.PRIO_PROCESS, hand.pid) == own + NICE["hand"] < own
+        assert os.getpriority(os.PRIO_PROCESS, quality.pid) == own
+    finally:
+        rig.stop()
+    assert hand.poll() is not None and quality.poll() is not None

@@ -96,7 +96,10 @@ class Operator:
         self.records: list[GraspRecord] = []
 
     def put_json(self, key: str, value: Any) -> None:
-        self.session.put(key, json.dumps(value), encoding=zenoh.Encoding("application/json"))
+        """A command (scene, target, servo): sent once, so it waits for room rather than being
+        dropped when a link is congested (Zenoh's default for puts)."""
+        block = zenoh.CongestionControl.BLOCK
+        self.session.put(key, json.dumps(value), encoding=zenoh.Encoding("application/json"), congestion_control=block)
 
     def _scene(self, grasp: Grasp | None) -> None:
         key = self.keys.of("sim", "scene")

@@ -24,12 +24,31 @@ log = logging.getLogger("graspq.up")
 ROOT = Path(__file__).resolve().parents[2]
 SERVICES = ("world", "hand", "tactile", "tracker", "quality")
 PR_SET_PDEATHSIG = 1
+#: niceness of the processes that close the hand's control loop: the world (it stands for the
+#: hand's own board, whose clock no host load slows) and the hand service (a control PC gives its
+#: loop priority). On a busy host the loop otherwise runs late, and the PD control then makes
+#: the fingers bounce on the object (measured: with one CPU hog, 7 of 16 grasps lacked force
+#: closure, against 1 of 12 with this)
+NICE = {"world": -10, "hand": -10}
 
 
 def _die_with_parent() -> None:
     """In the child: get SIGTERM if graspq up dies, so no service outlives it (Linux)."""
     with contextlib.suppress(OSError):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def _child_setup(nice: int) -> Any:
+    """What the child runs before exec: :func:`_die_with_parent`, then ``nice`` where allowed
+    (a negative one needs root or CAP_SYS_NICE; the caller checks what it got)."""
+
+    def setup() -> None:
+        _die_with_parent()
+        if nice:
+            with contextlib.suppress(OSError):
+                os.nice(nice)
+
+    return setup
 
 
 def port_free(port: int) -> bool:
@@ -97,10 +116,14 @@ class Rig:
             stderr=subprocess.STDOUT,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
             start_new_session=True,  # Ctrl-C reaches graspq up only; it stops these in order
-            preexec_fn=_die_with_parent,
+            preexec_fn=_child_setup(NICE.get(name, 0)),
         )
         self.procs[name] = proc
         log.info("started %s (pid %d)", name, proc.pid)
+        wanted = os.getpriority(os.PRIO_PROCESS, 0) + NICE.get(name, 0)
+        with contextlib.suppress(OSError):  # the child may already have gone
+            if os.getpriority(os.PRIO_PROCESS, proc.pid) > wanted:
+                log.warning("%s runs at normal priority (raising it needs root or CAP_SYS_NICE)", name)
         return proc
 
     def _common(self) -> list[str]:
