@@ -28,7 +28,7 @@ PR_SET_PDEATHSIG = 1
 #: hand's own board, whose clock no host load slows) and the hand service (a control PC gives its
 #: loop priority). On a busy host the loop otherwise runs late, and the PD control then makes
 #: the fingers bounce on the object (measured: with one CPU hog, 7 of 16 grasps lacked force
-#: closure, against 1 of 12 with this)
+#: closure, against 2 of 22 with this)
 NICE = {"world": -10, "hand": -10}
 
 
