@@ -13,6 +13,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
@@ -38,7 +39,7 @@ def _die_with_parent() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
-def _child_setup(nice: int) -> Any:
+def _child_setup(nice: int) -> Callable[[], None]:
     """What the child runs before exec: :func:`_die_with_parent`, then ``nice`` where allowed
     (a negative one needs root or CAP_SYS_NICE; the caller checks what it got)."""
 
