@@ -121,7 +121,7 @@ class Rig:
         )
         self.procs[name] = proc
         log.info("started %s (pid %d)", name, proc.pid)
-        wanted = os.getpriority(os.PRIO_PROCESS, 0) + NICE.get(name, 0)
+        wanted = max(-20, os.getpriority(os.PRIO_PROCESS, 0) + NICE.get(name, 0))  # -20: the highest
         with contextlib.suppress(OSError):  # the child may already have gone
             if os.getpriority(os.PRIO_PROCESS, proc.pid) > wanted:
                 log.warning("%s runs at normal priority (raising it needs root or CAP_SYS_NICE)", name)
