@@ -283,7 +283,7 @@ def test_queries_are_answered_while_a_set_takes_seconds(router: str, tmp_path: P
             status = wait_for(missed, timeout=60)
             slow = wait_for(lambda: [m for m in got if len(m["contacts"]) == 4], timeout=60)[0]
         assert slow["compute_time"] > 1.0, slow["compute_time"]  # the test's premise
-        assert slowest < 0.5, slowest
+        assert slowest < min(1.0, slow["compute_time"] / 3), (slowest, slow["compute_time"])  # FIFO: the whole set
         assert status["counters"]["dropped"]["missing_forces"] <= burst
         assert proc.stop() == 0, proc.output()
 
