@@ -105,6 +105,7 @@ class QualityPipeline:
         self._pending: deque[Forces] = deque(maxlen=config.queue)  # oldest first
         self._recent: deque[Forces] = deque(maxlen=max(1, config.smoothing_window))
         self._inputs: list[tuple[Any, Callable[[zenoh.Sample], None]]] = []  # (channel, decoder)
+        self._worker_inputs: list[tuple[Any, Callable[[zenoh.Sample], None]]] = []  # and the forces
         self._forces_sub: zenoh.Subscriber | None = None
         self._drain_lock = threading.Lock()  # the worker, or the watch while forces are silent
         self._worker: threading.Thread | None = None
@@ -132,6 +133,7 @@ class QualityPipeline:
             self._inputs.append((sub.handler, on))
         forces = session.declare_subscriber(keys.forces, zenoh.handlers.RingChannel(CHANNEL))
         self._forces_sub = self.svc.declare(forces)
+        self._worker_inputs = [*self._inputs, (forces.handler, self.on_forces)]
 
     def _received(self, stream: str, sample: zenoh.Sample, cls: type[Any]) -> Any:
         self.svc.counters.inc("received")
@@ -188,9 +190,7 @@ class QualityPipeline:
         """Take every sample waiting in the joints, pose (and hand pose) channels, and with
         ``forces`` (the worker only) then in the forces channel; each loop is bounded by the
         channel's capacity."""
-        inputs = list(self._inputs)
-        if forces and self._forces_sub is not None:
-            inputs.append((self._forces_sub.handler, self.on_forces))
+        inputs = self._worker_inputs if forces else self._inputs
         with self._drain_lock:
             for handler, on in inputs:
                 for _ in range(CHANNEL):
