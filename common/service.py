@@ -24,6 +24,10 @@ from common.session import ZenohOptions, add_zenoh_args, open_session, zenoh_opt
 
 log = logging.getLogger(__name__)
 
+#: bytes accepted on a subscriber or queryable unless it says otherwise (the largest graspq
+#: message, a metrics map with 16 contacts, is a few KiB)
+DEFAULT_MAX_BYTES = 64 * 1024
+
 
 @dataclass
 class ServiceConfig:
@@ -176,6 +180,59 @@ class Service:
         encoding = zenoh.Encoding(ENCODING)
         pub = self.session.declare_publisher(key, encoding=encoding, congestion_control=congestion, express=True)
         return self.declare(pub)
+
+    def subscribe(
+        self,
+        key: str,
+        handler: Callable[[zenoh.Sample], None],
+        *,
+        name: str,
+        max_bytes: int = DEFAULT_MAX_BYTES,
+    ) -> zenoh.Subscriber:
+        """A subscriber whose callback can neither be flooded with a huge payload nor raise.
+
+        A payload over ``max_bytes`` is dropped as ``oversized_<name>`` before ``handler`` sees
+        it; any exception from ``handler`` is counted as ``callback_error_<name>`` and logged
+        (at most once a second), so nothing a client sends ends or silences the service.
+        """
+
+        def guarded(sample: zenoh.Sample) -> None:
+            try:
+                size = len(sample.payload)
+                if size > max_bytes:
+                    self.counters.drop(f"oversized_{name}", f"{size} bytes on {key} (limit {max_bytes})", self.log)
+                    return
+                handler(sample)
+            except Exception as exc:  # a callback that raises is a bad input, never a dead service
+                self.counters.drop(f"callback_error_{name}", f"{type(exc).__name__}: {exc}"[:200], self.log)
+
+        return self.declare(self.session.declare_subscriber(key, guarded))
+
+    def queryable(
+        self,
+        key: str,
+        handler: Callable[[zenoh.Query], None],
+        *,
+        name: str,
+        max_bytes: int = DEFAULT_MAX_BYTES,
+    ) -> zenoh.Queryable:
+        """A queryable that always answers: an oversized payload or an exception in ``handler``
+        gets an error reply (counted as ``oversized_<name>`` / ``callback_error_<name>``)."""
+
+        def guarded(query: zenoh.Query) -> None:
+            try:
+                size = len(query.payload) if query.payload is not None else 0
+                if size > max_bytes:
+                    self.counters.drop(f"oversized_{name}", f"{size} bytes on {key} (limit {max_bytes})", self.log)
+                    query.reply_err(f"payload: {size} bytes is over the {max_bytes}-byte limit of {key}")
+                    return
+                handler(query)
+            except Exception as exc:  # the asker gets a reason, the service keeps running
+                self.counters.drop(f"callback_error_{name}", f"{type(exc).__name__}: {exc}"[:200], self.log)
+                with contextlib.suppress(Exception):
+                    query.reply_err(f"{key}: internal error ({type(exc).__name__}); see the service log")
+
+        return self.declare(self.session.declare_queryable(key, guarded))
 
     def publish(self, pub: zenoh.Publisher, msg: Message | dict[str, Any]) -> None:
         pub.put(msg.encode() if isinstance(msg, Message) else pack(msg))
