@@ -1,18 +1,30 @@
-"""Hand service rates: joints published over Zenoh by ``graspq hand --sim`` and driver sets over slcan, 5 s each."""
+"""Hand service rates: joints published over Zenoh by ``graspq hand --sim`` and driver sets over slcan, 5 s each.
+
+The slcan run is repeated beside CPU-bound processes (``--load N``, default 2), as on a busy lab PC.
+``--compare-head`` also runs the driver of the last commit (``git show HEAD:...``) the same way.
+"""
 
 from __future__ import annotations
 
+import argparse
+import contextlib
+import importlib.util
 import os
+import subprocess
 import sys
+import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from common.messages import Joints  # noqa: E402
 from services.hand.driver import AllegroDriver  # noqa: E402
+from services.hand.service import HandConfig  # noqa: E402
 from tests.helpers import Proc, client, service_status, start_router  # noqa: E402
 
 SECONDS = 5.0
@@ -52,23 +64,62 @@ def bench_service() -> None:
         )
 
 
-def bench_slcan() -> None:
-    with Proc("-m", "services.hand.simulator", "--slcan") as sim:
-        path = sim.readline()
-        with AllegroDriver("slcan", path, bus_kwargs={"sleep_after_open": 0}) as drv:
+@contextlib.contextmanager
+def cpu_hogs(n: int) -> Iterator[None]:
+    """``n`` busy-looping processes for the duration, ended by PID."""
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    try:
+        yield
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
+
+
+def head_driver() -> Any:
+    """The AllegroDriver class of the last commit, loaded beside the working tree's."""
+    src = subprocess.run(
+        ["git", "show", "HEAD:services/hand/driver.py"], cwd=ROOT, capture_output=True, text=True, check=True
+    ).stdout
+    tmp = Path(tempfile.mkdtemp()) / "driver_head.py"
+    tmp.write_text(src)
+    spec = importlib.util.spec_from_file_location("services.hand.driver_head", tmp)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up while the class is made
+    spec.loader.exec_module(mod)
+    return mod.AllegroDriver
+
+
+def bench_slcan(driver_cls: Any = AllegroDriver, label: str = "", load: int = 0) -> None:
+    with Proc("-m", "services.hand.simulator", "--slcan") as sim, cpu_hogs(load):
+        path = sim.readline(timeout=60)
+        periods = HandConfig().watchdog_periods  # as the service runs it
+        with driver_cls("slcan", path, watchdog_periods=periods, bus_kwargs={"sleep_after_open": 0}) as drv:
             c0, w0 = time.process_time(), time.monotonic()
             n = 0
             while time.monotonic() - w0 < SECONDS:
                 if drv.read_set(0.1) is not None:
                     n += 1
             dt = time.monotonic() - w0
+            where = f"beside {load} CPU-bound processes" if load else "idle host"
             print(
-                f"driver over slcan pty (separate simulator process): {n / dt:.1f} sets/s, "
+                f"driver{label} over slcan pty (separate simulator process, {where}): {n / dt:.1f} sets/s, "
                 f"driver CPU {100 * (time.process_time() - c0) / dt:.0f} % of a core, "
-                f"incomplete sets {drv.counts['incomplete_set']}"
+                f"incomplete sets {drv.counts['incomplete_set']}, "
+                f"watchdog faults {drv.counts['watchdog']} ({periods} periods), "
+                f"bus faults {drv.counts['bus_error']}"
             )
 
 
 if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--load", type=int, default=2, help="CPU-bound processes beside the loaded run")
+    parser.add_argument("--compare-head", action="store_true", help="also run the last commit's driver")
+    args = parser.parse_args()
     bench_service()
-    bench_slcan()
+    old = head_driver() if args.compare_head else None
+    for load in (0, args.load):  # each run beside the last commit's, so both see the same host
+        bench_slcan(load=load)
+        if old is not None:
+            bench_slcan(old, " (HEAD)", load=load)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import can
 import numpy as np
 import pytest
@@ -180,3 +182,18 @@ def test_position_roundtrip(raw: list[int], finger: int, dev: int) -> None:
 def test_radians_to_raw_within_one_count(q: list[float]) -> None:
     raw = p.radians_to_raw(np.array(q))
     np.testing.assert_allclose(raw * p.RAD_PER_COUNT, q, atol=p.RAD_PER_COUNT / 2 + 1e-12)
+
+
+@given(
+    st.integers(0, 0x1FFFFFFF),
+    st.binary(max_size=64),
+    st.booleans(),
+    st.booleans(),
+    st.integers(0, 15),
+)
+def test_any_frame_decodes_or_raises_a_protocol_error(arb: int, data: bytes, ext: bool, rtr: bool, dlc: int) -> None:
+    """Whatever a device or a garbled adapter line delivers, decoding raises nothing else (the driver
+    drops a ProtocolError and would otherwise end the service)."""
+    msg = can.Message(arbitration_id=arb, data=data, is_extended_id=ext, is_remote_frame=rtr, dlc=dlc, check=False)
+    with contextlib.suppress(p.ProtocolError):
+        p.decode_message(msg)

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import random
+import signal
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -24,13 +27,14 @@ from tests.helpers import Proc, wait_for
 pytestmark = pytest.mark.timeout(60)
 
 # a generous watchdog: a loaded test machine must not fake a dead hand (silence tests still trip it)
-FAST = {"backoff": (0.05, 0.2), "reply_timeout": 0.2, "watchdog_periods": 20}
+FAST: dict[str, Any] = {"backoff": (0.05, 0.2), "reply_timeout": 1.0, "watchdog_periods": 20}
 
 
 class Rig:
     """A simulator and the way to reach it (interface, channel) for one backend."""
 
     def __init__(self, backend: str, **sim_kwargs: Any) -> None:
+        sim_kwargs.setdefault("record_sets", 100_000)
         self.slcan: SlcanSimulator | None = None
         if backend == "virtual":
             self.sim = AllegroSimulator(**sim_kwargs).start()
@@ -180,6 +184,120 @@ def test_dropped_frame_restarts_the_set(vrig: Rig) -> None:
         assert drv.state == "running"
 
 
+def moving_joints(sim: AllegroSimulator) -> None:
+    """Every physics step moves every joint by about 2 counts, so sets of different cycles differ."""
+    step = [0]
+
+    def sawtooth(q_old: np.ndarray, q_new: np.ndarray) -> np.ndarray:
+        step[0] += 1
+        return np.full(16, 0.2 + 2e-4 * (step[0] % 4000))
+
+    sim.set_joint_blocker(sawtooth)
+
+
+def drop_plan(rng: random.Random, n: int, p_drop: float) -> list[bool]:
+    """Random frame drops in runs of at most 3: a silent loss of a multiple of 4 frames starting
+    mid-set is the one loss no host can see without a device sequence (docs/hand.md)."""
+    plan, run = [], 0
+    for _ in range(n):
+        drop = run < 3 and rng.random() < p_drop
+        run = run + 1 if drop else 0
+        plan.append(drop)
+    return plan
+
+
+def test_no_torn_set_under_drops_reorders_and_reader_stalls(rig: Rig) -> None:
+    """Every set returned is one the hand sent, whatever was lost, reordered or parsed late."""
+    rng = random.Random(15)
+    moving_joints(rig.sim)
+    with rig.driver(watchdog_periods=200) as drv:
+        read_sets(drv, 3)
+        got: list[JointSet] = []
+
+        def read_some(n: int, *, reorder: bool = False) -> None:
+            end, start = time.monotonic() + 20, len(got)
+            sent_at_reorder = -10
+            while len(got) - start < n and time.monotonic() < end:
+                if reorder and len(rig.sim.sent_sets) - sent_at_reorder >= 3:
+                    sent_at_reorder = len(rig.sim.sent_sets)
+                    rig.sim.reorder_next(1)  # one set at a time: CAN never reorders, see drop_plan
+                if rng.random() < 0.2:
+                    time.sleep(rng.uniform(0.001, 0.012))  # the reader is preempted: frames queue up
+                js = drv.read_set(0.1)
+                if js is not None:
+                    got.append(js)
+            assert len(got) - start == n, f"{len(got) - start} of {n} sets; {dict(drv.counts)}"
+
+        rig.sim.drop_frames(drop_plan(rng, 1200, 0.2))
+        read_some(150)
+        broken = drv.counts["incomplete_set"]
+        assert broken > 20  # the drops happened and were seen
+        read_some(100, reorder=True)
+        assert drv.counts["incomplete_set"] > broken + 10
+        sent = set(rig.sim.sent_sets)
+        torn = [js.seq for js in got if tuple(int(v) for v in js.raw) not in sent]
+        assert not torn, f"sets {torn} match no set the hand sent"
+        assert len({tuple(js.raw) for js in got}) > 50  # the joints moved: a torn set would show
+
+
+def test_set_parsed_far_apart_is_accepted(rig: Rig) -> None:
+    """The reader stalls between the frames of one set (host preemption): the set still counts."""
+    moving_joints(rig.sim)
+    with rig.driver() as drv:
+        read_sets(drv, 3)
+        bus = drv._bus
+        assert bus is not None
+        recv = bus.recv
+        stalls = [0]
+
+        def stalled_recv(timeout: float | None = None) -> can.Message | None:
+            msg = recv(timeout)
+            if msg is not None and msg.arbitration_id == p.arbitration_id(p.POSITION + 1) and stalls[0] < 10:
+                stalls[0] += 1
+                time.sleep(0.02)  # nearly 7 periods between frames 1 and 2 of this set
+            return msg
+
+        bus.recv = stalled_recv  # type: ignore[method-assign]
+        before = drv.counts["sets"]
+        sets = read_sets(drv, 12)
+        assert stalls[0] == 10
+        assert drv.counts["incomplete_set"] == 0 and drv.counts["sets"] - before == 12
+        sent = set(rig.sim.sent_sets)
+        assert all(tuple(int(v) for v in js.raw) in sent for js in sets)
+
+
+def test_garbled_slcan_line_is_a_bus_fault_and_sets_resume() -> None:
+    """python-can's slcan parser raises ValueError on a malformed line: a counted fault, not the end."""
+    r = Rig("slcan")
+    try:
+        assert r.slcan is not None
+        with r.driver() as drv:
+            read_sets(drv, 3)
+            drv.set_servo(True)
+            r.slcan.garble()
+            run_until_degraded(drv)
+            assert drv.counts["bus_error"] == 1 and drv.faults == 1
+            assert "ValueError" in drv.detail and not drv.servo_on
+            wait_for(lambda: not r.sim.servo_on, timeout=5)
+            recover(drv)
+            read_sets(drv, 10)
+            assert drv.state == "running" and drv.counts["reopen"] >= 1
+            r.slcan.garble(b"t0848ZZ\r")  # not hex: bytearray.fromhex raises another ValueError
+            run_until_degraded(drv)
+            assert drv.counts["bus_error"] == 2
+            recover(drv)
+            garbled, broken = drv.counts["garbled"], drv.counts["incomplete_set"]
+            r.slcan.garble(b"t08480102\r")  # parses, as a finger-1 frame 2 bytes long: dropped, no fault
+            end = time.monotonic() + 5
+            while drv.counts["garbled"] == garbled and time.monotonic() < end:
+                drv.read_set(0.05)
+            assert drv.counts["garbled"] == garbled + 1 and drv.counts["bus_error"] == 2
+            assert drv.counts["incomplete_set"] == broken + 1  # it ends the set it fell into
+            read_sets(drv, 5)
+    finally:
+        r.close()
+
+
 def test_watchdog_zeroes_torque_and_reopens(rig: Rig) -> None:
     with rig.driver() as drv:
         read_sets(drv, 2)
@@ -279,6 +397,18 @@ def test_simulator_process_over_slcan_and_dead_bus() -> None:
             assert drv.counts["bus_error"] + drv.counts["watchdog"] >= 1
         finally:
             drv.close()
+
+
+def test_simulator_process_garbles_a_line_on_sigusr1() -> None:
+    with Proc("-m", "services.hand.simulator", "--slcan") as sim:
+        path = sim.readline(timeout=15)
+        with AllegroDriver("slcan", path, bus_kwargs={"sleep_after_open": 0}, **FAST) as drv:
+            read_sets(drv, 5)
+            os.kill(sim.pid, signal.SIGUSR1)
+            run_until_degraded(drv)
+            assert drv.counts["bus_error"] == 1
+            recover(drv)
+            read_sets(drv, 5)
 
 
 # ------------------------------------------------------------ slcan adapter side

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import termios
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -219,6 +220,35 @@ def test_port_loss_retry_and_resume(tmp_path: Path) -> None:
                 assert drv.counters["reconnect_attempts"] >= 2 and drv.counters["resumed"] == 1
     finally:
         first.close()
+
+
+def test_any_port_exception_is_an_outage_not_the_end(sim: FastrakSimulator, monkeypatch: pytest.MonkeyPatch) -> None:
+    """pyserial raises more than SerialException: tcflush on a hung-up pty raises termios.error
+    (not an OSError). Raised while reading or while configuring, it is an outage with a reopen."""
+    hung_up = termios.error(5, "Input/output error")
+    with FastrakDriver(sim.path, silence_timeout=0.5, retry_initial=0.02) as drv:
+        fresh(drv)
+        ser = drv._ser
+        assert ser is not None
+
+        def failing_read(size: int = 1) -> bytes:
+            raise hung_up
+
+        monkeypatch.setattr(ser, "read", failing_read)
+        assert drv.read(0.05) == [] and not drv.connected
+        assert drv.counters["outages"] == 1
+        calls = [0]
+        real_reset = serial.Serial.reset_input_buffer
+
+        def reset_once(self: serial.Serial) -> None:
+            calls[0] += 1
+            if calls[0] == 1:
+                raise hung_up
+            real_reset(self)
+
+        monkeypatch.setattr(serial.Serial, "reset_input_buffer", reset_once)
+        poses_until(drv, lambda p: drv.counters["resumed"] >= 1, timeout=8.0)
+        assert calls[0] >= 2 and drv.counters["reconnect_attempts"] >= 2 and drv.connected
 
 
 def test_open_on_a_silent_port_raises_or_retries() -> None:

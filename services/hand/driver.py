@@ -23,6 +23,8 @@ log = logging.getLogger(__name__)
 
 #: frames read past a watchdog expiry (already queued) before the missing set counts as a fault
 _GRACE_FRAMES = 64
+#: periods this driver still listens past a watchdog expiry before the missing set counts as a fault
+_GRACE_PERIODS = 2
 
 
 class DriverError(Exception):
@@ -85,8 +87,10 @@ class JointSet:
 
 @dataclass
 class _Assembly:
-    mask: int = 0
-    first: float = 0.0  # timestamp of the first frame of the partial set
+    """The set being read: the hand streams fingers 0, 1, 2, 3 back to back every period."""
+
+    next: int = 0  # the finger due next; 0 when no set is partly read
+    skipping: bool = True  # after a break: frames are skipped until the next finger-0 frame
     raw: np.ndarray = field(default_factory=lambda: np.zeros(16, dtype=np.int64))
 
 
@@ -95,9 +99,16 @@ class AllegroDriver:
 
     ``read_set(timeout)`` returns complete position sets (paced by the hand's clock) and runs
     the watchdog; ``send_torques`` sends the 4 torque frames of one control step. On a fault
-    (no complete set for ``watchdog_periods`` periods, an error frame, bus-off, an interface
-    error) the driver zeroes the torques, turns the servo off, stops the stream, closes the bus
-    and reopens it with exponential backoff, leaving the servo off; ``faults`` counts these.
+    (no complete set for ``watchdog_periods`` periods, an error frame, bus-off, any exception
+    from the CAN library) the driver zeroes the torques, turns the servo off, stops the stream,
+    closes the bus and reopens it with exponential backoff, leaving the servo off; ``faults``
+    counts these.
+
+    A set is the 4 finger frames in the order the hand sends them (0, 1, 2, 3): CAN keeps one
+    sender's frame order, so a set read in that order is one cycle of the hand however late or
+    far apart this host parsed its frames. A frame out of that order, or a garbled position
+    frame, ends the partial set (``incomplete_set``) and frames are skipped until the next
+    finger 0, so frames of two cycles are never combined.
     """
 
     def __init__(
@@ -122,8 +133,6 @@ class AllegroDriver:
         self.device_id = device_id
         self.period_ms = period_ms
         self.watchdog_s = watchdog_periods * period_ms / 1000.0
-        # the 4 frames of one set come within ~0.5 ms (sheet section 5); older partial sets are stale
-        self._set_window = 0.85 * period_ms / 1000.0
         self.reply_timeout = reply_timeout
         self.poll_interval = poll_interval
         self._backoff_min, self._backoff_max = backoff
@@ -143,6 +152,7 @@ class AllegroDriver:
         self._status: p.StatusBits | None = None
         self._last_set = 0.0
         self._grace = 0
+        self._grace_end = 0.0
         self._next_poll = 0.0
         self._next_reopen = 0.0
         self._logged: dict[str, float] = {}
@@ -197,27 +207,31 @@ class AllegroDriver:
     def is_open(self) -> bool:
         return self._bus is not None
 
+    # Every call into the CAN library catches Exception: besides CanError and OSError, interfaces
+    # raise what their parsers hit (python-can's slcan: ValueError or IndexError on a garbled
+    # line), and none of it may end the service: it is a bus fault, handled by a reopen.
+
     def _open_bus(self) -> None:
         try:
             self._bus = can.Bus(interface=self.interface, channel=self.channel, bitrate=self.bitrate, **self.bus_kwargs)
-        except (can.CanError, OSError, ValueError) as exc:
-            raise BusFault(f"cannot open {self.interface} {self.channel}: {exc}") from exc
+        except Exception as exc:
+            raise BusFault(f"cannot open {self.interface} {self.channel}: {_describe(exc)}") from exc
 
     def _send(self, msg: can.Message) -> None:
         if self._bus is None:
             raise BusFault("bus is closed")
         try:
             self._bus.send(msg, timeout=0.05)
-        except (can.CanError, OSError) as exc:
-            raise BusFault(f"send failed: {exc}") from exc
+        except Exception as exc:
+            raise BusFault(f"send failed: {_describe(exc)}") from exc
 
     def _recv(self, timeout: float) -> can.Message | None:
         if self._bus is None:
             raise BusFault("bus is closed")
         try:
             return self._bus.recv(timeout=max(0.0, timeout))
-        except (can.CanError, OSError) as exc:
-            raise BusFault(f"receive failed: {exc}") from exc
+        except Exception as exc:
+            raise BusFault(f"receive failed: {_describe(exc)}") from exc
 
     def _safe_stop(self) -> None:
         """The shutdown sequence, best effort: every step is tried even if one fails."""
@@ -228,14 +242,14 @@ class AllegroDriver:
         for msg in [*p.torque_frames(np.zeros(16), d), p.servo(False, d), p.set_period(0, 0, 0, 0, d)]:
             try:
                 bus.send(msg, timeout=0.05)
-            except (can.CanError, OSError) as exc:
+            except Exception as exc:
                 self.counts["shutdown_send_failed"] += 1
-                log.debug("shutdown frame not sent: %s", exc)
+                log.debug("shutdown frame not sent: %s", _describe(exc))
         self._bus = None
         try:
             bus.shutdown()
-        except (can.CanError, OSError) as exc:
-            log.debug("bus shutdown: %s", exc)
+        except Exception as exc:
+            log.debug("bus shutdown: %s", _describe(exc))
 
     def _startup(self) -> None:
         self.state = "starting"
@@ -326,6 +340,9 @@ class AllegroDriver:
             return None
         except p.Garbled as exc:
             self._drop("garbled", str(exc))
+            msg_id, device = p.split_id(msg.arbitration_id)
+            if p.POSITION <= msg_id < p.POSITION + 4 and device == self.device_id:
+                self._break_set("a garbled position frame")
             return None
         if msg.arbitration_id & 0x3 != self.device_id:
             self.counts["other_device"] += 1
@@ -346,20 +363,25 @@ class AllegroDriver:
             self._status = rec.status
         return rec
 
-    def _assemble(self, rec: p.Position, stamp: float) -> JointSet | None:
-        bit = 1 << rec.finger
+    def _break_set(self, why: str) -> None:
+        """End the partial set: a frame of it was lost. Frames up to the next finger 0 are skipped."""
         asm = self._asm
-        if asm.mask and (asm.mask & bit or abs(stamp - asm.first) > self._set_window):
-            # a finger repeated, or the partial set is from an earlier period: a frame was lost
-            self._drop("incomplete_set", "position set incomplete (frame lost)")
-            asm.mask = 0
-        if not asm.mask:
-            asm.first = stamp
+        if not asm.skipping:
+            self._drop("incomplete_set", f"position set incomplete ({why})")
+        asm.next, asm.skipping = 0, True
+
+    def _assemble(self, rec: p.Position) -> JointSet | None:
+        asm = self._asm
+        if rec.finger != asm.next:
+            self._break_set(f"finger {rec.finger} frame where finger {asm.next} was due")
+            if rec.finger != 0:
+                return None
+        asm.skipping = False
         asm.raw[4 * rec.finger : 4 * rec.finger + 4] = rec.raw
-        asm.mask |= bit
-        if asm.mask != 0x0F:
+        asm.next = rec.finger + 1
+        if asm.next < 4:
             return None
-        asm.mask = 0
+        asm.next = 0
         self._seq += 1
         raw = asm.raw.copy()
         self.counts["sets"] += 1
@@ -401,10 +423,13 @@ class AllegroDriver:
                         self._send(p.request(p.TEMPERATURE + f, self.device_id))
                 wd_left = self._last_set + self.watchdog_s - now
                 if wd_left <= 0:
-                    # frames already queued (this host was busy, not the hand) are not a fault,
-                    # but only so many of them: unrelated traffic must not hide a dead hand
+                    # Frames queued while this host was busy are not a fault, nor frames sent as
+                    # soon as it runs again (a stall of this process stalls an in-process simulator
+                    # too); but only so many and so long: other traffic must not hide a dead hand.
+                    if self._grace == 0:
+                        self._grace_end = now + _GRACE_PERIODS * self.period_ms / 1000.0
                     self._grace += 1
-                    msg = self._recv(0.0) if self._grace <= _GRACE_FRAMES else None
+                    msg = self._recv(self._grace_end - now) if self._grace <= _GRACE_FRAMES else None
                     if msg is None:
                         self._fault("watchdog", f"no complete position set for {self.watchdog_s * 1000:.0f} ms")
                         continue
@@ -423,7 +448,7 @@ class AllegroDriver:
                 continue
             rec = self._classify(msg)
             if isinstance(rec, p.Position):
-                js = self._assemble(rec, msg.timestamp or time.time())
+                js = self._assemble(rec)
                 if js is not None:
                     self._last_set = time.monotonic()
                     self._grace = 0
@@ -477,8 +502,8 @@ class AllegroDriver:
         try:
             self._open_bus()
             self._startup()
-        except (DriverError, can.CanError, OSError) as exc:
-            self.state, self.detail = "degraded", f"reopen failed: {exc}"
+        except Exception as exc:
+            self.state, self.detail = "degraded", f"reopen failed: {_describe(exc)}"
             self._warn("reopen_failed", f"hand reopen failed: {exc}")
             self.counts["reopen_failed"] += 1
             self._safe_stop()
@@ -486,3 +511,8 @@ class AllegroDriver:
             self._backoff = min(self._backoff * 2, self._backoff_max)
             return
         log.info("hand bus reopened")
+
+
+def _describe(exc: BaseException) -> str:
+    """``ValueError: invalid literal...``: the type says more than the message for library errors."""
+    return f"{type(exc).__name__}: {exc}"

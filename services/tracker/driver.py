@@ -40,6 +40,15 @@ class NoResponse(TrackerError, TimeoutError):
     """The tracker sent no valid record after configuration."""
 
 
+# Calls into pyserial catch Exception, not only SerialException and OSError: a port can fail in
+# other ways (termios.error from tcflush on a hung-up pty, TypeError from a port closed under a
+# read, ValueError), and none of it may end the service: it is an outage, reopened with backoff.
+
+
+def _describe(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}"
+
+
 def output_items(fmt: str, orientation: str) -> tuple[int, ...]:
     """The ``O`` list the driver uses.
 
@@ -208,10 +217,11 @@ class FastrakDriver:
             try:
                 ser.write(proto.stop_continuous())
                 ser.flush()
-            except (serial.SerialException, OSError):
-                pass
+            except Exception as exc:
+                log.debug("tracker stop on close: %s", _describe(exc))
             finally:
-                ser.close()
+                with contextlib.suppress(Exception):
+                    ser.close()
 
     def _connect(self) -> None:
         try:
@@ -224,16 +234,17 @@ class FastrakDriver:
                 timeout=0.02,
                 write_timeout=1.0,
             )
-        except (serial.SerialException, OSError, ValueError) as exc:
+        except Exception as exc:
             raise PortError(f"cannot open {self.port}: {exc}") from exc
         try:
             self._configure(ser)
         except NoResponse:  # before OSError: a TimeoutError is an OSError
             ser.close()
             raise
-        except (serial.SerialException, OSError) as exc:
-            ser.close()
-            raise PortError(f"{self.port} failed during configuration: {exc}") from exc
+        except Exception as exc:
+            with contextlib.suppress(Exception):
+                ser.close()
+            raise PortError(f"{self.port} failed during configuration: {_describe(exc)}") from exc
         with self._io:
             self._ser = ser
         self._last_record = time.monotonic()
@@ -297,7 +308,7 @@ class FastrakDriver:
         with self._io:
             ser, self._ser = self._ser, None
         if ser is not None:
-            with contextlib.suppress(serial.SerialException, OSError):
+            with contextlib.suppress(Exception):
                 ser.close()
         if self._outage is None:
             self._outage = why
@@ -336,9 +347,8 @@ class FastrakDriver:
         while True:
             try:
                 data = ser.read(max(1, ser.in_waiting))
-            except (serial.SerialException, OSError, TypeError) as exc:
-                # TypeError: pyserial reading a port closed under it by another thread
-                self._lost(f"port error: {exc}")
+            except Exception as exc:
+                self._lost(f"port error: {_describe(exc)}")
                 return out
             now = time.monotonic()
             if data:
@@ -359,7 +369,15 @@ class FastrakDriver:
 
     def _feed(self, data: bytes, out: list[TrackerPose]) -> None:
         before = dict(self.parser.dropped)
-        records = self.parser.feed(data)
+        try:
+            records = self.parser.feed(data)
+        except Exception as exc:  # bytes the parser did not expect: a drop, never the end
+            self.parser.reset()
+            self.counters["dropped_undecodable"] += 1
+            log.warning("tracker bytes not decodable, parser reset: %s", _describe(exc))
+            if self.on_drop:
+                self.on_drop("undecodable", f"{len(data)}-byte chunk from {self.port}: {_describe(exc)}")
+            return
         for reason, n in self.parser.dropped.items():
             grew = n - before.get(reason, 0)
             if grew and reason != "bytes":
@@ -372,7 +390,13 @@ class FastrakDriver:
         stamp = time.time()
         for rec in records:
             if isinstance(rec, proto.DataRecord):
-                pose = self._pose(rec, stamp)
+                try:
+                    pose = self._pose(rec, stamp)
+                except ValueError as exc:  # e.g. an orientation with no rotation
+                    self.counters["dropped_implausible"] += 1
+                    if self.on_drop:
+                        self.on_drop("implausible", str(exc))
+                    continue
                 if pose is not None:
                     out.append(pose)
             else:
@@ -434,6 +458,6 @@ class FastrakDriver:
                 raise PortError(f"the tracker on {self.port} is not connected")
             try:
                 ser.write(cmd)
-            except (serial.SerialException, OSError) as exc:
-                raise PortError(f"write to {self.port} failed: {exc}") from exc
+            except Exception as exc:
+                raise PortError(f"write to {self.port} failed: {_describe(exc)}") from exc
         self.counters["commands"] += 1
