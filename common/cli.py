@@ -15,8 +15,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("services.quality.evaluate_cli", "evaluate a grasp description (JSON in, JSON out)"),
     "query": ("common.query_cli", "query a key (status, latest metrics, history, ...)"),
     "watch": ("common.watch", "live terminal view of the metrics"),
+    "status": ("common.status_cli", "every service of a rig in one table: state, rates, drops, device, servo"),
     "world": ("services.world.__main__", "the simulated world: device simulators on ptys"),
     "up": ("services.world.up", "run a whole simulated rig and the paper's experiment"),
+    "calibrate": ("services.calibrate.__main__", "bring-up checks: force sign, tare, sensor mounts, tracker"),
 }
 
 

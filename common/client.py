@@ -11,7 +11,8 @@ import zenoh
 
 from common.keys import Keys
 from common.messages import ENCODING, MessageError, Metrics, pack, unpack_map
-from common.session import DEFAULT_ENDPOINT, ZenohOptions, open_session
+from common.session import ZenohOptions, open_session, resolve
+from common.settings import rig_name
 
 
 class QueryError(RuntimeError):
@@ -48,13 +49,55 @@ def get(session: zenoh.Session, selector: str, payload: Any = None, timeout: flo
     return out
 
 
-class Client:
-    """``with Client(rig="default", connect=["tcp/host:7447"]) as c: c.latest()``."""
+def rigs_alive(session: zenoh.Session, timeout: float = 1.0) -> dict[str, list[str]]:
+    """Every rig with a service up on this network: rig -> its services (liveliness tokens)."""
+    out: dict[str, list[str]] = {}
+    for reply in session.liveliness().get("graspq/*/@alive/*", timeout=timeout):
+        if reply.ok is not None:
+            parts = str(reply.ok.key_expr).split("/")
+            if len(parts) == 4:
+                out.setdefault(parts[1], []).append(parts[3])
+    return {rig: sorted(names) for rig, names in sorted(out.items())}
 
-    def __init__(self, rig: str = "default", connect: list[str] | None = None, mode: str = "client") -> None:
-        self.keys = Keys(rig)
-        self._session = open_session(ZenohOptions(mode=mode, connect=connect or [DEFAULT_ENDPOINT]))
+
+def rig_hint(session: zenoh.Session, rig: str, timeout: float = 1.0) -> str:
+    """A phrase for a "no reply" message: which other rigs are up (the ``default``/``sim`` trap)."""
+    try:
+        others = [r for r in rigs_alive(session, timeout) if r != rig]
+    except zenoh.ZError:
+        return ""
+    if not others:
+        return ""
+    return f"; rig {rig!r} has no services up, rigs that do: {', '.join(others)} (give --rig or GRASPQ_RIG)"
+
+
+class Client:
+    """``with Client(rig="default", connect=["tcp/host:7447"]) as c: c.latest()``.
+
+    Settings resolve as for every graspq command: an argument, then the environment
+    (``GRASPQ_RIG``, ``GRASPQ_CONNECT``, ``GRASPQ_MODE``, ``GRASPQ_ZENOH_CONFIG``), then the Zenoh
+    config file, then the defaults (rig ``default``, ``tcp/127.0.0.1:7447``). ``options``, when
+    given, are used as they are (already resolved). A bad setting raises ValueError naming it.
+    """
+
+    def __init__(
+        self,
+        rig: str | None = None,
+        connect: list[str] | None = None,
+        mode: str | None = None,
+        zenoh_config: str | None = None,
+        *,
+        options: ZenohOptions | None = None,
+    ) -> None:
+        self.keys = Keys(rig_name(rig))
+        self.options = options or resolve(mode=mode, connect=connect, config_file=zenoh_config)
+        self._session = open_session(self.options)
         self._subscribers: list[zenoh.Subscriber[Any]] = []
+
+    @property
+    def session(self) -> zenoh.Session:
+        """The client's Zenoh session, for keys the methods below do not cover."""
+        return self._session
 
     def _one(self, selector: str, payload: Any = None, timeout: float = 5.0) -> Any:
         replies = get(self._session, selector, payload, timeout)
@@ -82,10 +125,19 @@ class Client:
     def status(self, service: str, timeout: float = 5.0) -> dict[str, Any]:
         return dict(self._one(self.keys.status(service), timeout=timeout))
 
+    def statuses(self, timeout: float = 2.0) -> list[dict[str, Any]]:
+        """The status of every service of the rig that answers within ``timeout``."""
+        replies = get(self._session, self.keys.status("*"), timeout=timeout)
+        return [dict(r) for r in replies if isinstance(r, dict)]
+
     def alive(self, timeout: float = 2.0) -> list[str]:
         """Names of the services whose liveliness token is up."""
         replies = self._session.liveliness().get(self.keys.alive_all, timeout=timeout)
         return sorted(str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None)
+
+    def hint(self, timeout: float = 1.0) -> str:
+        """Which other rigs have services up, when this one has none (empty otherwise)."""
+        return rig_hint(self._session, self.keys.rig, timeout)
 
     def subscribe(self, callback: Callable[[dict[str, Any]], None]) -> zenoh.Subscriber[Any]:
         """Call ``callback(metrics)`` for every published metrics message (malformed ones skipped)."""

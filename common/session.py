@@ -1,4 +1,11 @@
-"""Zenoh sessions opened from one place: mode, endpoints, config file; multicast scouting always off."""
+"""Zenoh sessions opened from one place: mode, endpoints, config file; multicast scouting always off.
+
+Every graspq command and ``common.client.Client`` resolve their Zenoh settings here, the same
+way: a flag (or keyword argument), then the environment (``GRASPQ_CONNECT``, ``GRASPQ_LISTEN``,
+``GRASPQ_MODE``, ``GRASPQ_ZENOH_CONFIG``, ``GRASPQ_RECONNECT``), then the ``--zenoh-config``
+file, then the defaults below. Whatever else the file sets (access control, authentication,
+TLS, timeouts) is kept as written.
+"""
 
 from __future__ import annotations
 
@@ -6,16 +13,27 @@ import argparse
 import json
 import logging
 import os
+import re
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import zenoh
 
 log = logging.getLogger(__name__)
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+#: where ``graspq router`` listens unless told otherwise (zenoh's own default is every interface)
+DEFAULT_LISTEN = DEFAULT_ENDPOINT
 MODES = ("client", "peer", "router")
+#: the longest wait, in seconds, between attempts to reach a lost router; attempts start
+#: RECONNECT_FIRST s after the loss and double up to it. Zenoh's own default is 1 s doubling to
+#: 4 s, so a service finds a restarted router up to 4 s late; one TCP connect attempt every
+#: 0.5 s costs nothing on a lab network.
+DEFAULT_RECONNECT = 0.5
+RECONNECT_FIRST = 0.1
 
 
 class SessionError(ConnectionError):
@@ -24,12 +42,18 @@ class SessionError(ConnectionError):
 
 @dataclass
 class ZenohOptions:
-    """How to reach the Zenoh network; flag > environment > config file > default."""
+    """Resolved Zenoh settings: build them with :func:`zenoh_options` (flags) or :func:`resolve`.
+
+    ``connect`` empty means the default endpoint for a client; ``reconnect`` (the longest wait
+    between attempts to reach a lost router, s) None means the config file's ``connect/retry``
+    if it has one, else ``DEFAULT_RECONNECT``.
+    """
 
     mode: str = "client"
     connect: list[str] = field(default_factory=list)
     listen: list[str] = field(default_factory=list)
     config_file: str | None = None
+    reconnect: float | None = None
 
     def endpoints(self) -> list[str]:
         """Connect endpoints, defaulting to the local router for a client."""
@@ -42,14 +66,105 @@ def _split(value: str | None) -> list[str]:
     return [part.strip() for part in (value or "").split(",") if part.strip()]
 
 
+def _zenoh_reason(exc: Exception) -> str:
+    """Zenoh's parse error as a short phrase with its line and column."""
+    text = re.sub(r" at \S+\.rs:\d+\.?", "", str(exc))
+    found = re.search(r'msg: "(.*?)", location: Some\(Location \{ line: (\d+), column: (\d+)', text)
+    if found:
+        return f"{found[1]} (line {found[2]}, column {found[3]})"
+    found = re.search(r"-->\s*(\d+):(\d+).*?=\s*([^\n]+)", text, re.S)
+    if found:
+        return f"{found[3].strip()} (line {found[1]}, column {found[2]})"
+    first = next((line.strip() for line in text.splitlines() if line.strip()), "unreadable")
+    return first[:200]
+
+
+def load_zenoh_file(path: str, source: str = "--zenoh-config") -> zenoh.Config:
+    """A Zenoh JSON5/YAML config file; a missing or malformed one is a ValueError naming it."""
+    if not os.path.isfile(path):
+        raise ValueError(f"{source} {path}: no such file")
+    try:
+        return zenoh.Config.from_file(path)
+    except zenoh.ZError as exc:
+        raise ValueError(f"{source} {path}: not a valid zenoh config: {_zenoh_reason(exc)}") from None
+
+
+_DEFAULTS = zenoh.Config()
+
+
+def _file_value(config: zenoh.Config, key: str) -> Any:
+    """A setting the file gives (None when it leaves zenoh's default)."""
+    value = json.loads(config.get_json(key))
+    return None if value == json.loads(_DEFAULTS.get_json(key)) else value
+
+
+def _endpoints_for(value: Any, mode: str) -> list[str]:
+    """A file's endpoint list, or its per-mode map's entry for ``mode``."""
+    if isinstance(value, Mapping):
+        value = value.get(mode)
+    return [str(v) for v in value] if isinstance(value, list) else []
+
+
+def resolve(
+    *,
+    mode: str | None = None,
+    connect: list[str] | None = None,
+    listen: list[str] | None = None,
+    config_file: str | None = None,
+    reconnect: float | None = None,
+    default_mode: str = "client",
+    router: bool = False,
+    env: Mapping[str, str] | None = None,
+) -> ZenohOptions:
+    """Settings from arguments, then the environment, then the config file, then defaults.
+
+    ``router``: the settings of ``graspq router``, which is always a router, listens on
+    ``DEFAULT_LISTEN`` unless told otherwise, and ignores ``GRASPQ_CONNECT`` and ``GRASPQ_MODE``
+    (they say where the *clients* go; a router given them would connect to itself).
+    ValueError names the setting that is wrong.
+    """
+    env = os.environ if env is None else env
+    source = "--zenoh-config" if config_file else "GRASPQ_ZENOH_CONFIG"
+    config_file = config_file or env.get("GRASPQ_ZENOH_CONFIG") or None
+    file = load_zenoh_file(config_file, source) if config_file else None
+    if router:
+        mode = "router"
+    else:
+        env_mode = env.get("GRASPQ_MODE")
+        if not mode and env_mode and env_mode not in MODES:
+            raise ValueError(f"GRASPQ_MODE: {env_mode!r} is not one of {', '.join(MODES)}")
+        mode = mode or env_mode or (_file_value(file, "mode") if file else None) or default_mode
+    if mode not in MODES:
+        raise ValueError(f"--mode: {mode!r} is not one of {', '.join(MODES)}")
+    connect = list(connect or ([] if router else _split(env.get("GRASPQ_CONNECT"))))
+    if not connect and file is not None:
+        connect = _endpoints_for(_file_value(file, "connect/endpoints"), mode)
+    listen = list(listen or _split(env.get("GRASPQ_LISTEN")))
+    if not listen and file is not None:
+        listen = _endpoints_for(_file_value(file, "listen/endpoints"), mode)
+    if not listen and mode == "router":
+        listen = [DEFAULT_LISTEN]
+    for endpoint in [*connect, *listen]:
+        if "/" not in endpoint:
+            raise ValueError(f"--connect/--listen: {endpoint!r} is not an endpoint like tcp/HOST:PORT")
+    if reconnect is None and env.get("GRASPQ_RECONNECT"):
+        try:
+            reconnect = float(env["GRASPQ_RECONNECT"])
+        except ValueError:
+            raise ValueError(f"GRASPQ_RECONNECT: {env['GRASPQ_RECONNECT']!r} is not a number of seconds") from None
+    if reconnect is not None and not 0.01 <= reconnect <= 60:
+        raise ValueError(f"--reconnect: {reconnect!r} s is outside 0.01-60 s")
+    return ZenohOptions(mode=mode, connect=connect, listen=listen, config_file=config_file, reconnect=reconnect)
+
+
 def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
     """The Zenoh flags every graspq command takes."""
-    group = parser.add_argument_group("zenoh")
+    group = parser.add_argument_group("zenoh (flag > environment > --zenoh-config file > default)")
     group.add_argument(
         "--connect",
         action="append",
         metavar="ENDPOINT",
-        help=f"endpoint to connect to, repeatable (env GRASPQ_CONNECT; default {DEFAULT_ENDPOINT})",
+        help=f"endpoint to connect to, repeatable (GRASPQ_CONNECT, comma separated; default {DEFAULT_ENDPOINT})",
     )
     group.add_argument(
         "--listen",
@@ -59,34 +174,52 @@ def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument("--mode", choices=MODES, help="zenoh mode (GRASPQ_MODE; default client)")
     group.add_argument("--zenoh-config", metavar="FILE", help="zenoh JSON5 config file (GRASPQ_ZENOH_CONFIG)")
+    group.add_argument(
+        "--reconnect",
+        type=float,
+        metavar="S",
+        help=f"longest wait between attempts to reach a lost router, s (GRASPQ_RECONNECT; "
+        f"default: the --zenoh-config file's connect/retry, else {DEFAULT_RECONNECT:g})",
+    )
 
 
-def zenoh_options(args: argparse.Namespace, default_mode: str = "client") -> ZenohOptions:
-    """Options from parsed flags, falling back to the environment, then to defaults."""
-    env = os.environ
-    connect = getattr(args, "connect", None) or _split(env.get("GRASPQ_CONNECT"))
-    listen = getattr(args, "listen", None) or _split(env.get("GRASPQ_LISTEN"))
-    mode = getattr(args, "mode", None) or env.get("GRASPQ_MODE") or default_mode
-    if mode not in MODES:
-        raise ValueError(f"GRASPQ_MODE: {mode!r} is not one of {', '.join(MODES)}")
-    config_file = getattr(args, "zenoh_config", None) or env.get("GRASPQ_ZENOH_CONFIG") or None
-    if config_file and not os.path.isfile(config_file):
-        raise ValueError(f"--zenoh-config: no such file {config_file!r}")
-    for endpoint in [*connect, *listen]:
-        if "/" not in endpoint:
-            raise ValueError(f"--connect/--listen: {endpoint!r} is not an endpoint like tcp/HOST:PORT")
-    return ZenohOptions(mode=mode, connect=list(connect), listen=list(listen), config_file=config_file)
+def zenoh_options(args: argparse.Namespace, default_mode: str = "client", router: bool = False) -> ZenohOptions:
+    """Options from parsed flags, then the environment, the config file and defaults (:func:`resolve`)."""
+    return resolve(
+        mode=getattr(args, "mode", None),
+        connect=getattr(args, "connect", None),
+        listen=getattr(args, "listen", None),
+        config_file=getattr(args, "zenoh_config", None),
+        reconnect=getattr(args, "reconnect", None),
+        default_mode=default_mode,
+        router=router,
+    )
 
 
 def make_config(options: ZenohOptions) -> zenoh.Config:
-    """A zenoh.Config for ``options``, with multicast scouting switched off."""
-    config = zenoh.Config.from_file(options.config_file) if options.config_file else zenoh.Config()
+    """A zenoh.Config for ``options`` over its config file, with multicast scouting switched off.
+
+    Only what ``options`` resolved is written (mode, endpoints, retry period); everything else in
+    the file, such as access control, authentication and TLS, is kept as the file has it.
+    """
+    config = load_zenoh_file(options.config_file) if options.config_file else zenoh.Config()
     config.insert_json5("mode", json.dumps(options.mode))
     endpoints = options.endpoints()
     if endpoints:
         config.insert_json5("connect/endpoints", json.dumps(endpoints))
     if options.listen:
         config.insert_json5("listen/endpoints", json.dumps(options.listen))
+    period = options.reconnect
+    if period is None and (options.config_file is None or _file_value(config, "connect/retry") is None):
+        period = DEFAULT_RECONNECT
+    if period is not None:
+        max_ms = max(1, round(period * 1000))
+        retry = {
+            "period_init_ms": min(max_ms, round(RECONNECT_FIRST * 1000)),
+            "period_max_ms": max_ms,
+            "period_increase_factor": 2.0,
+        }
+        config.insert_json5("connect/retry", json.dumps(retry))
     # Only loopback traffic is allowed on these machines, and labs rarely want discovery by
     # broadcast: multicast scouting is off in every graspq configuration.
     config.insert_json5("scouting/multicast/enabled", "false")
@@ -101,12 +234,15 @@ def open_session(
 ) -> zenoh.Session:
     """Open a session; with ``retry`` keep trying (with backoff) until it opens or ``stop`` is set."""
     backoff = 0.2
+    make_config(options)  # a bad config file is a ValueError here, never a retry loop
     while True:
         try:
             return zenoh.open(make_config(options))
         except zenoh.ZError as exc:
             if not retry:
-                raise SessionError(f"cannot open zenoh session ({options.mode}): {exc}") from exc
+                reason = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc)).strip()
+                where = ", ".join(options.endpoints()) or "the network"
+                raise SessionError(f"cannot open a zenoh {options.mode} session to {where}: {reason}") from exc
             log.warning(
                 "zenoh: cannot reach %s, retrying in %.1f s",
                 ", ".join(options.endpoints()) or "the network",

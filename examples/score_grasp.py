@@ -27,10 +27,11 @@ def equator_grasp(mu: float) -> dict:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--connect", default="tcp/127.0.0.1:7447")
-    p.add_argument("--rig", default="default")
+    p.add_argument("--connect", help="router endpoint (GRASPQ_CONNECT; default tcp/127.0.0.1:7447)")
+    p.add_argument("--rig", help="rig name (GRASPQ_RIG; default default)")
     args = p.parse_args()
-    with Client(args.rig, [args.connect]) as client:
+    # unset flags fall back to the environment and defaults, as for every graspq command
+    with Client(args.rig, [args.connect] if args.connect else None) as client:
         for mu in (0.3, 0.5, 1.0):
             result = client.evaluate(equator_grasp(mu))
             print(
