@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Iterator
 
 import msgpack
@@ -13,8 +15,8 @@ import pytest
 import zenoh
 
 from common.messages import Joints, unpack_map
-from services.hand.control import load_settings
-from tests.helpers import ROOT, Proc, client, service_status, start_router, wait_for
+from services.hand.control import MAX_PAYLOAD, TargetError, load_settings, parse_servo, parse_target
+from tests.helpers import ROOT, Proc, client, query_map, service_status, start_router, wait_for
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -99,7 +101,11 @@ def test_follows_targets_and_refuses_malformed_ones(router: str, hand: Proc) -> 
     assert status["control"]["servo"] is True
 
 
-def test_losing_the_router_turns_the_servo_off() -> None:
+def servo_on_in_joints(j: Joiner) -> bool:
+    return bool((m := j.latest()) is not None and m.status and m.status.get("servo"))
+
+
+def test_losing_the_router_past_the_grace_turns_the_servo_off() -> None:
     proc, endpoint = start_router()
     with (
         proc,
@@ -110,15 +116,87 @@ def test_losing_the_router_turns_the_servo_off() -> None:
             j = Joiner(session)
             wait_for(j.latest, timeout=10)  # the session knows the routes before it puts
             session.put(f"graspq/{RIG}/hand/servo", "on")
-            wait_for(lambda: (m := j.latest()) is not None and m.status and m.status.get("servo"), timeout=10)
+            wait_for(lambda: servo_on_in_joints(j), timeout=10)
         proc.stop()
-        wait_for(lambda: "no Zenoh router" in hand.output(), timeout=15)
+        wait_for(lambda: "servo off" in hand.output() and "no Zenoh router for" in hand.output(), timeout=15)
         assert hand.popen.poll() is None  # the service lives on
         again, _ = start_router(int(endpoint.rsplit(":", 1)[1]))
-        with again:  # the client reconnects: the servo stayed off
+        with again:  # the client reconnects: the servo stayed off, and status says why
             status = service_status(endpoint, RIG, "hand", timeout=30)
             assert status["control"]["servo"] is False
-            assert status["control"]["servo_reason"] == "router lost"
+            assert status["control"]["servo_reason"].startswith("router lost")
+            assert status["counters"]["servo_off_router_lost"] == 1
+            assert status["state"] == "degraded" and "servo off after router lost" in status["detail"]
+            with client(endpoint) as session:  # a servo put clears the fault
+                session.put(f"graspq/{RIG}/hand/servo", "on")
+                wait_for(lambda: service_status(endpoint, RIG, "hand")["state"] == "running", timeout=15)
+
+
+def test_a_router_restart_within_the_grace_keeps_the_grasp() -> None:
+    proc, endpoint = start_router()
+    port = int(endpoint.rsplit(":", 1)[1])
+    with Proc("-m", "services.hand", "--sim", "--connect", endpoint, "--rig", RIG) as hand:  # default grace
+        with proc:
+            wait_for(lambda: service_status(endpoint, RIG, "hand")["state"] == "running", timeout=30)
+            assert service_status(endpoint, RIG, "hand")["liveness"]["router_grace_s"] == 10.0
+            with client(endpoint) as session:
+                j = Joiner(session)
+                wait_for(j.latest, timeout=10)
+                session.put(f"graspq/{RIG}/hand/servo", "on")
+                session.put(f"graspq/{RIG}/hand/target", "pinch")
+                wait_for(lambda: servo_on_in_joints(j), timeout=10)
+        wait_for(lambda: "holding the target" in hand.output(), timeout=15)
+        again, _ = start_router(port)
+        with again:
+            status = wait_for(lambda: (s := service_status(endpoint, RIG, "hand", 30))["liveness"]["router"] and s, 30)
+            assert status["counters"]["router_lost"] == 1
+            assert "servo_off_router_lost" not in status["counters"]
+            assert status["control"]["servo"] is True and status["control"]["fault"] is None
+            assert 0 < status["liveness"]["last_outage_s"] < 10.0
+            wait_for(lambda: service_status(endpoint, RIG, "hand")["state"] == "running", timeout=15)
+            with client(endpoint) as session:  # the grasp is still held where the target put it
+                j = Joiner(session)
+                wait_for(j.latest, timeout=10)
+                last = j.latest()
+                assert last is not None and last.status is not None and last.status["servo"] is True
+                assert float(np.max(np.abs(np.array(last.position) - POSES["pinch"]))) < 0.05
+
+
+def test_a_flood_and_an_oversized_payload_leave_the_hand_holding(router: str) -> None:
+    args = ["--sim", "--connect", router, "--rig", RIG, "--watchdog-periods", "50"]
+    with Proc("-m", "services.hand", *args), client(router) as session:
+        service_status(router, RIG, "hand")
+        j = Joiner(session)
+        wait_for(j.latest, timeout=10)
+        session.put(f"graspq/{RIG}/hand/servo", "on")
+        wait_for(lambda: servo_on_in_joints(j), timeout=10)
+        block = zenoh.CongestionControl.BLOCK  # a put that big is otherwise dropped on the way
+        session.put(f"graspq/{RIG}/hand/target", b"[" + b"0, " * (4 << 20) + b"0]", congestion_control=block)
+        session.put(f"graspq/{RIG}/hand/servo", b"x" * (1 << 20), congestion_control=block)  # 12 MiB, 1 MiB
+        pub = session.declare_publisher(f"graspq/{RIG}/hand/target")
+        with j.lock:
+            before = len(j.joints)
+        sent, answered, end = 0, 0, time.monotonic() + 3.0
+        while time.monotonic() < end:
+            pub.put(json.dumps([0.001 * (sent % 100)] * 12 + [0.4, 0.0, 0.0, 0.0]))
+            sent += 1
+            if sent % 5000 == 0:  # status answers during the flood
+                answered += len(query_map(session, f"graspq/{RIG}/hand/status", timeout=10))
+        pub.put("pinch")  # the latest target wins
+        target = POSES["pinch"]
+        wait_for(lambda: (m := j.latest()) is not None and np.max(np.abs(np.array(m.position) - target)) < 0.02, 20)
+        with j.lock:
+            during = len(j.joints) - before
+        status = service_status(router, RIG, "hand")
+    counters = status["counters"]
+    assert answered == sent // 5000
+    assert during > 0  # the joints kept coming
+    assert status["control"]["servo"] is True and status["state"] == "running"
+    assert "can_watchdog" not in counters
+    assert counters["dropped"]["oversized_target"] == 1 and counters["dropped"]["oversized_servo"] == 1
+    assert counters["dropped"]["rate_limited_target"] > 0
+    assert counters["targets"] + counters["dropped"]["rate_limited_target"] <= sent + 1  # zenoh may drop some too
+    print(f"flood: {sent} targets in 3 s, {counters['targets']} served, {during} joint sets published")
 
 
 def test_runs_unchanged_against_the_slcan_simulator_process(router: str) -> None:
@@ -135,12 +213,30 @@ def test_runs_unchanged_against_the_slcan_simulator_process(router: str) -> None
 
 
 @pytest.mark.parametrize(
+    ("payload", "reason"),
+    [
+        (b"[" * 2000 + b"]" * 2000, "nested too deep"),
+        (b"\x81\x91\x01\x02", "neither msgpack"),  # a msgpack map keyed by a list
+        (b"0" * (MAX_PAYLOAD + 1), f"over the {MAX_PAYLOAD}-byte limit"),
+        (b"\x00" * (10 << 20), f"over the {MAX_PAYLOAD}-byte limit"),
+    ],
+)
+def test_payloads_that_cannot_be_decoded_are_refused_with_a_reason(payload: bytes, reason: str) -> None:
+    with pytest.raises(TargetError, match=reason):
+        parse_target(payload, POSES)
+    with pytest.raises(TargetError):
+        parse_servo(payload)
+
+
+@pytest.mark.parametrize(
     ("args", "field"),
     [
         (["--poses", "/nonexistent/hand.yaml"], "--poses"),
         (["--interface", "bogus"], "--interface"),
         (["--bitrate", "500000"], "--bitrate"),
         (["--device-id", "4"], "--device-id"),
+        (["--command-rate", "0"], "--command-rate"),
+        (["--router-loss", "0"], "--router-loss"),
     ],
 )
 def test_bad_flags_exit_2_with_one_sentence(args: list[str], field: str) -> None:

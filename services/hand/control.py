@@ -31,6 +31,8 @@ DEFAULT_KP = 3000.0
 DEFAULT_KD = 50.0
 #: default speed at which the set-point moves towards a new target (rad/s)
 DEFAULT_MAX_SPEED = 2.0
+#: largest target or servo payload (bytes): a 16-angle JSON target is about 300 bytes
+MAX_PAYLOAD = 4096
 
 
 class TargetError(ValueError):
@@ -113,22 +115,30 @@ def _decode_payload(payload: bytes | str) -> Any:
     """Printable UTF-8 text is JSON or a plain word; anything else is msgpack.
 
     (Text first, because a one-character text such as ``1`` is also a valid msgpack integer.)
+    A payload over :data:`MAX_PAYLOAD` bytes is refused before any decoding, so no command can
+    hold the GIL for long; nesting too deep for either decoder is a refusal, not an exception.
     """
     if isinstance(payload, str):
         payload = payload.encode()
+    if len(payload) > MAX_PAYLOAD:
+        raise TargetError(f"payload: {len(payload)} bytes is over the {MAX_PAYLOAD}-byte limit")
     try:
         text = payload.decode("utf-8")
     except UnicodeDecodeError:
         text = None
-    if text is not None and text.strip() and all(c.isprintable() or c.isspace() for c in text):
+    # str.split and str.isprintable run in C: whitespace is allowed, other control characters not
+    if text is not None and text.strip() and "".join(text.split()).isprintable():
         text = text.strip()
         try:
             return json.loads(text)
+        except RecursionError:
+            raise TargetError("payload: JSON nested too deep") from None
         except ValueError:
             return text
     try:
         return msgpack.unpackb(payload, raw=False, strict_map_key=False)
-    except (ValueError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as exc:
+    except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as exc:
+        # TypeError: a map with an unhashable key (a list), which Python cannot hold
         raise TargetError("payload is neither msgpack, JSON nor UTF-8 text") from exc
 
 
@@ -270,7 +280,8 @@ class HandControl:
 
     Thread-safe requests (``request_target``, ``request_servo``) come from Zenoh callbacks; the
     loop thread calls :meth:`run_once`. No torque frame is sent while the servo is off. A driver
-    fault (watchdog, bus error) latches the servo off until a new servo-on request.
+    fault (watchdog, bus error) or :meth:`go_safe` latches the servo off until a new servo
+    request; :attr:`fault` names why while it is latched.
     """
 
     def __init__(self, driver: AllegroDriver, settings: HandSettings, *, period_s: float = 0.003) -> None:
@@ -290,6 +301,8 @@ class HandControl:
         self.last_result: TargetResult | None = None
         self.last_torque: np.ndarray | None = None
         self.servo_reason = "start-up"
+        #: why the servo was turned off by a fault or a safety stop; None once a servo put came
+        self.fault: str | None = None
         self._faults_seen = driver.faults
 
     # ------------------------------------------------------------ requests (any thread)
@@ -317,9 +330,18 @@ class HandControl:
         return res
 
     def request_servo(self, on: bool, reason: str = "request") -> None:
+        """A servo put: applied on the next control step; it also clears a latched fault."""
         with self._lock:
             self._pending_servo = (on, reason)
             self.servo_requested = on
+
+    def go_safe(self, reason: str) -> None:
+        """Zero torques and servo off on the next control step, latched as :attr:`fault` until a
+        new servo put (a lost router or command stream must not resume motion unattended)."""
+        with self._lock:
+            self._pending_servo = (False, reason)
+            self.servo_requested = False
+            self.fault = reason
 
     # ------------------------------------------------------------ loop (one thread)
 
@@ -331,10 +353,13 @@ class HandControl:
             self.pd.target = target.position
         if self.driver.faults != self._faults_seen:
             self._faults_seen = self.driver.faults
-            if self.servo_requested or self.driver.servo_on:
-                log.warning("hand fault: servo off until a new servo-on request")
             with self._lock:
+                was_on = self.servo_requested or (servo is not None and servo[0])
                 self.servo_requested = False
+                if was_on:  # a fault with the servo off stops nothing: no latch to clear
+                    self.fault = f"hand fault ({self.driver.detail or 'driver fault'})"
+            if was_on:
+                log.warning("hand fault: servo off until a new servo-on request")
             self.servo_reason = "fault"
             servo = None
         if servo is not None:
@@ -348,9 +373,15 @@ class HandControl:
                 self.pd.reset(js.position)
                 if self.pd.target is None:
                     self.pd.target = self.pd.setpoint  # nothing asked yet: hold where it is
+            if not on and self.driver.servo_on:
+                self.driver.send_torques(np.zeros(16))  # the sheet's order: zero torques, then servo off
             if on != self.driver.servo_on or not on:
                 self.driver.set_servo(on)
             self.servo_reason = why
+            if why == "request":
+                with self._lock:
+                    if self._pending_servo is None:  # no safety stop came in the meantime
+                        self.fault = None
 
     def run_once(self, timeout: float) -> JointSet | None:
         """Read one complete set; if servo is on, send one PD torque set. Returns the set."""
@@ -369,5 +400,6 @@ class HandControl:
         return {
             "servo": self.driver.servo_on,
             "servo_reason": self.servo_reason,
+            "fault": self.fault,
             "target": None if self.last_result is None else self.last_result.as_dict(),
         }
