@@ -5,6 +5,10 @@ force stamp when the stamp falls between two of their samples, or the newest sam
 force is newer (the usual case: forces arrive at 1 kHz). A set exists only when each stream's sample
 is within ``max_age`` of the force stamp. ROS's approximate-time policy would use each pose once and
 so emit at most 120 sets a second, dropping most force samples.
+
+Stamps are bounded against the receiver's clock (:class:`StampBounds`), so one sample from a wrong
+clock cannot hold a stream; a run of samples older than a stream's newest (:class:`LateRun`) is the
+sender's clock stepped back, and the stream starts again from them.
 """
 
 from __future__ import annotations
@@ -16,6 +20,46 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
+#: samples in a row older than their stream's newest that mean the sender's clock stepped back
+#: (reordering in the network delays one sample, not ten; ten forces are 10 ms, ten poses 83 ms)
+STEP_RUN = 10
+
+
+@dataclass(frozen=True)
+class StampBounds:
+    """How far a stamp may be from the receiver's clock: ``max_future`` s ahead (clock offset
+    between machines), ``max_past`` s behind (offset plus the network's and the queue's delay)."""
+
+    max_future: float = 0.5
+    max_past: float = 30.0
+
+    def check(self, stamp: float, now: float) -> str | None:
+        """``"future"``, ``"past"``, or None when ``stamp`` is within bounds of ``now``."""
+        if stamp - now > self.max_future:
+            return "future"
+        if now - stamp > self.max_past:
+            return "past"
+        return None
+
+
+class LateRun:
+    """Counts samples in a row that were older than their stream's newest; ``late()`` says when
+    the run is long enough to mean a clock step (then the caller resets the stream)."""
+
+    def __init__(self, limit: int = STEP_RUN) -> None:
+        self.limit = limit
+        self.count = 0
+
+    def late(self) -> bool:
+        self.count += 1
+        if self.count >= self.limit:
+            self.count = 0
+            return True
+        return False
+
+    def ok(self) -> None:
+        self.count = 0
 
 
 @dataclass(frozen=True)
@@ -63,6 +107,13 @@ class StreamBuffer:
             if len(stamps) > self.maxlen:
                 del stamps[0], self._seqs[0], self._values[0]
             return outcome
+
+    def clear(self) -> None:
+        """Forget every sample (the sender's clock stepped back: the old stamps mean nothing now)."""
+        with self._lock:
+            self._stamps.clear()
+            self._seqs.clear()
+            self._values.clear()
 
     def newest_stamp(self) -> float | None:
         with self._lock:

@@ -3,19 +3,21 @@
 from __future__ import annotations
 
 from collections import deque
+from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
-from common.messages import Forces
-from common.sync import PoseBuffer, StreamBuffer, slerp
+from common.messages import Forces, MessageError, Metrics, pack
+from common.sync import STEP_RUN, LateRun, PoseBuffer, StampBounds, StreamBuffer, slerp
 from services.quality.__main__ import main as quality_main
 from services.quality.config import build_config
 from services.quality.contacts import ContactModel, contacts, invert, pose_matrix
 from services.quality.history import MetricsRing, parse_history_parameters
-from services.quality.params import QualityParams
-from services.quality.service import next_sample, next_slot
+from services.quality.params import QualityParams, Unservable
+from services.quality.service import MAX_DEPTH, decode_payload, next_sample, next_slot
+from services.quality.state import default_state_file, load_params, save_params
 
 Q = np.deg2rad([-5, 26, 58, 51, 5, 27, 59, 51, 0, 0, 10, 10, 77, 10, 68, 11])
 
@@ -81,7 +83,7 @@ def test_contact_states_threshold_and_valid_region() -> None:
     assert states == {"index": "contact", "middle": "no_contact", "ring": "outside_valid_region", "thumb": "no_data"}
     assert [c.finger for c in found] == ["index"]
     tip = model.hand.sensor_frames(Q)[0]
-    np.testing.assert_allclose(found[0].position, tip[:3, 3] + 0.012 * tip[:3, 2], atol=1e-12)
+    np.testing.assert_allclose(found[0].position, tip[:3, 3] + model.dome_radius * tip[:3, 2], atol=1e-12)
 
 
 def test_hand_receiver_gives_the_same_contacts_as_a_static_palm_pose() -> None:
@@ -134,6 +136,12 @@ def test_a_reused_model_follows_the_pose_and_the_palm() -> None:
         ({"contact": {"mounts": {"pinky": {}}}}, "mounts.pinky"),
         ({"reference": [0, 0]}, "reference"),
         ({"measures": ["volume", "beauty"]}, "measures"),
+        ({"measures": ["volume"]}, "measures"),  # seconds a set: not at the default 100 Hz
+        ({"measures": ["volume"], "edges": 64, "max_rate": 0.1}, "measures"),  # every set would fail
+        ({"max_future": -1}, "max_future"),
+        ({"max_past": "long"}, "max_past"),
+        ({"max_hold": -0.1}, "max_hold"),
+        ({"state_file": 3}, "state_file"),
     ],
 )
 def test_bad_settings_name_the_field(settings: dict, field: str) -> None:
@@ -259,3 +267,117 @@ def test_compiled_sensor_frames_equal_the_kinematics_module(side: str) -> None:
         np.testing.assert_allclose(model.sensor_frames(q), frames, rtol=0, atol=1e-14)
         base = pose_matrix(rng.normal(size=3), rng.normal(size=4))
         np.testing.assert_allclose(model.sensor_frames(q, base), base @ frames, rtol=0, atol=1e-14)
+
+
+def test_stamps_are_bounded_by_the_receivers_clock() -> None:
+    bounds = StampBounds(max_future=0.5, max_past=30.0)
+    now = 1000.0
+    assert bounds.check(now + 0.4, now) is None and bounds.check(now - 29.0, now) is None
+    assert bounds.check(now + 3600.0, now) == "future" and bounds.check(now - 3600.0, now) == "past"
+
+
+def test_a_run_of_late_samples_means_a_clock_step() -> None:
+    run = LateRun()
+    assert not any(run.late() for _ in range(STEP_RUN - 1))
+    run.ok()  # one newer sample: the late ones were reordering, not a step
+    assert not any(run.late() for _ in range(STEP_RUN - 1))
+    assert run.late()  # the tenth in a row
+    buf = StreamBuffer("joints")
+    buf.add(10.0, 1, np.array([1.0]))
+    buf.clear()
+    assert len(buf) == 0 and buf.newest_stamp() is None and buf.sample(10.0, 1.0) is None
+
+
+def test_queries_and_puts_are_decoded_within_bounds() -> None:
+    assert decode_payload(b'{"mu": 0.3}', "application/json", 100) == ({"mu": 0.3}, True)
+    assert decode_payload(pack({"mu": 0.3}), "application/msgpack", 100) == ({"mu": 0.3}, False)
+    deep = b"[" * (MAX_DEPTH + 2) + b"]" * (MAX_DEPTH + 2)
+    cases = [
+        (b"[" * 20_000 + b"]" * 20_000, "application/json", "nested"),  # past Python's recursion limit
+        (deep, "application/json", "nested"),
+        (pack({"a": 1}).replace(b"\xa1a", b"\xc4\x01a"), "application/msgpack", "keys must be text"),  # a bytes key
+        (b"\x81\x91\x01\x02", "application/msgpack", "not msgpack"),  # a list as a map key
+        (b"x" * 101, "application/json", "limit"),
+    ]
+    for raw, encoding, reason in cases:
+        with pytest.raises(ValueError, match=reason):
+            decode_payload(raw, encoding, 50_000 if reason != "limit" else 100)
+
+
+def test_params_that_cannot_be_served_are_refused_naming_the_field() -> None:
+    QualityParams(measures=("volume",)).check_servable(0.2)
+    QualityParams(measures=("sigma_min", "isotropy"), edges=64).check_servable(1000.0)
+    with pytest.raises(Unservable, match=r"^measures: volume with 64 edges .* every such set would fail"):
+        QualityParams(edges=64, measures=("volume",)).check_servable(0.1)
+    with pytest.raises(Unservable, match=r"^measures: volume takes seconds a set.*100 Hz"):
+        QualityParams(measures=("volume",)).check_servable(100.0)
+
+
+def test_the_state_file_is_written_whole_and_read_back(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "deep" / "quality.json"
+    assert load_params(path) is None
+    save_params(path, {"mu": 0.3})
+    save_params(path, {"mu": 0.25, "edges": 8})
+    assert load_params(path) == {"mu": 0.25, "edges": 8}
+    assert [p.name for p in path.parent.iterdir()] == ["quality.json"]
+    for text in ("{", "[1]", '{"v": 2, "params": {}}'):
+        path.write_text(text)
+        with pytest.raises(ValueError, match=str(path)):
+            load_params(path)
+    monkeypatch.setenv("GRASPQ_STATE_DIR", str(tmp_path / "state"))
+    assert default_state_file("lab") == tmp_path / "state" / "quality-lab.json"
+    assert build_config({}, {"rig": "lab"}).state_file == tmp_path / "state" / "quality-lab.json"
+    assert build_config({"state_file": ""}, {}).state_file is None
+    monkeypatch.delenv("GRASPQ_STATE_DIR")
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "xdg"))
+    assert default_state_file("lab") == tmp_path / "xdg" / "graspq" / "quality-lab.json"
+
+
+def metrics_map(**changes: object) -> dict:
+    unit = {"q_lrw": 0.01, "q_lrw_sum": 0.004, "force_closure": True, "force_closure_sum": True}
+    out = {
+        "v": 1,
+        "stamp": 12.5,
+        "seq": 3,
+        "unit": unit,
+        "measured": dict(unit, volume=1e-9),
+        "contacts": [{"finger": "index", "position": [0.0, 0.0, 0.01], "force": [0.0, 0.0, 1.0], "angle": 0.1}],
+        "fingers": {"index": "contact", "middle": "no_contact", "ring": "no_data", "thumb": "outside_valid_region"},
+        "overload": {},
+        "params": {"mu": 0.5, "edges": 6, "rho": 1.0, "measures": []},
+        "age": {"joints": 0.002, "pose": 0.004, "set": 0.001},
+        "held": [],
+        "compute_time": 0.0005,
+        "isotropy": 0.2,
+        "added_later": {"anything": [1, 2]},  # fields of a later version pass as they are
+    }
+    out.update(changes)
+    return out
+
+
+@pytest.mark.parametrize(
+    ("changes", "field"),
+    [
+        ({"unit": "lol"}, "unit"),
+        ({"unit": {"q_lrw": 0.1, "q_lrw_sum": 0.1}}, "unit.force_closure"),
+        ({"unit": {"q_lrw": "big", "q_lrw_sum": 0.1, "force_closure": True}}, "unit.q_lrw"),
+        ({"unit": {"q_lrw": 0.1, "q_lrw_sum": 0.1, "force_closure": "yes"}}, "unit.force_closure"),
+        ({"unit": {"q_lrw": 0.1, "q_lrw_sum": 0.1, "force_closure": True, "volume": "x"}}, "unit.volume"),
+        ({"measured": [1, 2]}, "measured"),
+        ({"measured": {"q_lrw": float("nan"), "q_lrw_sum": 0.1, "force_closure": True}}, "measured.q_lrw"),
+        ({"contacts": "none"}, "contacts"),
+        ({"contacts": [{"finger": "pinky", "position": [0, 0, 0], "force": [0, 0, 1]}]}, "contacts[0].finger"),
+        ({"contacts": [{"finger": "index", "position": [0, 0], "force": [0, 0, 1]}]}, "contacts[0].position"),
+        ({"fingers": {"index": "squeezing"}}, "fingers.index"),
+        ({"age": {"joints": "old"}}, "age.joints"),
+        ({"params": 5}, "params"),
+        ({"held": "joints"}, "held"),
+        ({"compute_time": True}, "compute_time"),
+    ],
+)
+def test_metrics_decode_names_the_bad_field(changes: dict, field: str) -> None:
+    assert Metrics.decode(pack(metrics_map())).to_map() == metrics_map()
+    assert Metrics.decode(pack(metrics_map(measured=None))).data["measured"] is None
+    with pytest.raises(MessageError) as err:
+        Metrics.decode(pack(metrics_map(**changes)))
+    assert str(err.value).startswith(field), str(err.value)

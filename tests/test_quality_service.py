@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
+import msgpack
 import numpy as np
 import pytest
 import yaml
@@ -15,9 +18,12 @@ import zenoh
 from common.client import Client, QueryError
 from common.kinematics import HandModel
 from common.messages import ENCODING, FINGERS, Forces, Joints, Pose
+from common.service import Service
+from common.session import ZenohOptions
 from services.quality import evaluate
 from services.quality.contacts import invert, pose_matrix
-from services.quality.service import CHANNEL
+from services.quality.params import QualityParams
+from services.quality.service import CHANNEL, FAIL_RUN, QualityConfig, QualityPipeline
 from tests.helpers import Proc, client, query_map, service_status, wait_for
 
 pytestmark = pytest.mark.timeout(90)
@@ -54,22 +60,47 @@ def true_contacts() -> list[dict[str, list[float]]]:
     return out
 
 
-@pytest.fixture
-def quality(router: str, tmp_path: Path) -> Iterator[Proc]:
+def settings_file(tmp_path: Path, **overrides: Any) -> Path:
+    """The test rig's quality settings with ``overrides``; the state file under ``tmp_path``."""
     settings = {
         "mu": MU,
         "max_age": 0.05,
         "max_rate": 200,
+        "state_file": str(tmp_path / "state" / "quality.json"),
         "contact": {
             "dome_radius": RADIUS,
             "threshold": 0.2,
             "palm_in_tracker": {"position": PALM_POS, "orientation": PALM_QUAT},
         },
+        **overrides,
     }
     config = tmp_path / "quality.yaml"
     config.write_text(yaml.safe_dump(settings))
+    return config
+
+
+@contextlib.contextmanager
+def run_quality(router: str, tmp_path: Path, **overrides: Any) -> Iterator[Proc]:
+    config = settings_file(tmp_path, **overrides)
     with Proc("-m", "services.quality", "--connect", router, "--rig", RIG, "--config", str(config)) as proc:
-        service_status(router, RIG, "quality")
+        with client(router) as session:
+
+            def up() -> list[dict[str, Any]] | None:
+                try:
+                    return query_map(session, f"graspq/{RIG}/quality/status", 1.0)
+                except RuntimeError:  # an error reply while an earlier run's session goes away
+                    return None
+
+            try:
+                wait_for(up, timeout=60)
+            except TimeoutError:
+                raise TimeoutError(f"the quality service did not come up: {proc.output()}") from None
+        yield proc
+
+
+@pytest.fixture
+def quality(router: str, tmp_path: Path) -> Iterator[Proc]:
+    with run_quality(router, tmp_path) as proc:
         yield proc
 
 
@@ -246,7 +277,7 @@ def test_queries_are_answered_while_a_set_takes_seconds(router: str, tmp_path: P
     sent meanwhile overflows their channel, and the service must still answer queries (a FIFO
     channel would block Zenoh's receive thread until the set ends), then count what it missed."""
     config = tmp_path / "slow.yaml"
-    settings = {"mu": MU, "max_rate": 1000, "measures": ["volume"], "contact": {"threshold": 0.2}}
+    settings = {"mu": MU, "max_rate": 0.2, "measures": ["volume"], "contact": {"threshold": 0.2}, "state_file": ""}
     config.write_text(yaml.safe_dump(settings))
     four = {**FORCES, "ring": [1.0, 1.2, 0.8]}
     burst = 3 * CHANNEL  # force samples sent while the slow set runs: the channel keeps the newest
@@ -323,4 +354,220 @@ def test_example_and_watch_run_against_a_live_service(router: str, quality: Proc
             watch.popen.wait(30)
             screen = watch.popen.stdout.read().decode() if watch.popen.stdout else ""
         assert watch.popen.returncode == 0, watch.output()
-        assert "grasp quality" in screen and "index" in screen
+        assert "q_lrw" in screen  # the live view, or one plain line per update without a terminal
+
+
+def status_of(session: zenoh.Session) -> dict[str, Any]:
+    return query_map(session, f"graspq/{RIG}/quality/status", 2.0)[0]
+
+
+def flowing(fake: Fake, got: list[dict[str, Any]], after: float, timeout: float = 20.0) -> list[dict[str, Any]]:
+    """Send sets until metrics stamped after ``after`` (this clock) arrive; return them."""
+
+    def newer() -> list[dict[str, Any]]:
+        fake.send(time.time())
+        time.sleep(0.005)
+        return [m for m in got if m["stamp"] > after]
+
+    return list(wait_for(newer, timeout=timeout, step=0.005))
+
+
+@pytest.mark.parametrize("stream", ["joints", "forces", "pose"])
+def test_a_stamp_an_hour_off_is_dropped_and_metrics_continue(router: str, quality: Proc, stream: str) -> None:
+    """One sample stamped an hour ahead used to stop the metrics for good (forces: every later
+    sample dropped as late; joints or pose: every set stale); now it is dropped on arrival."""
+    only = {"joints": stream == "joints", "pose": stream == "pose", "forces": stream == "forces"}
+    with client(router) as session, Client(RIG, [router]) as c:
+        fake = Fake(session)
+        got: list[dict[str, Any]] = []
+        c.subscribe(got.append)
+        flowing(fake, got, 0.0)
+        for offset in (3600.0, -3600.0):
+            fake.send(time.time() + offset, **only)
+            flowing(fake, got, time.time() + 0.1)
+        status = status_of(session)
+    dropped = status["counters"]["dropped"]
+    assert dropped.get(f"future_{stream}") == 1 and dropped.get(f"past_{stream}") == 1, dropped
+    assert all(abs(m["stamp"] - time.time()) < 600 for m in got)  # no metrics at the bad stamps
+    assert status["state"] == "running", status
+
+
+def test_a_sender_clock_stepped_back_resumes_the_metrics(router: str, quality: Proc) -> None:
+    """The sender's clock steps back 10 s (an NTP step): its samples are older than the ones held,
+    so they were all refused as late until the clock caught up. A run of them restarts each
+    stream instead, within a few samples."""
+    with client(router) as session, Client(RIG, [router]) as c:
+        fake = Fake(session)
+        got: list[dict[str, Any]] = []
+        c.subscribe(got.append)
+        flowing(fake, got, 0.0)
+        seq_at_step, started = fake.seq, time.monotonic()
+
+        def resumed() -> list[dict[str, Any]]:
+            fake.send(time.time() - 10.0)
+            time.sleep(0.005)
+            return [m for m in got if m["stamp"] < time.time() - 5.0]
+
+        wait_for(resumed, timeout=30, step=0.005)
+        took, sent = time.monotonic() - started, fake.seq - seq_at_step
+        status = status_of(session)
+    print(f"metrics resumed {took:.3f} s ({sent} sets sent) after the 10 s step back")
+    assert sent < 800, (sent, took)  # waiting for the clock to catch up would take ~1,600 sets (10 s)
+    counters = status["counters"]
+    assert all(counters.get(f"clock_step_{s}", 0) >= 1 for s in ("joints", "forces", "pose")), counters
+    assert counters["dropped"].get("late_forces", 0) < 20, counters["dropped"]
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("max_hold", [0.15, 0.05])
+def test_a_late_stream_is_held_within_max_hold_and_the_set_says_so(
+    router: str, tmp_path: Path, max_hold: float
+) -> None:
+    """Joints held for about 100 ms now and then (as a TCP retransmission holds a stream while the
+    forces come on another link): within ``max_hold`` the newest joints are used and the set lists
+    them in ``held``; beyond it the set is skipped as stale (``max_hold`` = ``max_age`` is the old
+    behaviour: every set of the hold lost)."""
+    with run_quality(router, tmp_path, max_hold=max_hold), client(router) as session, Client(RIG, [router]) as c:
+        fake = Fake(session)
+        got: list[dict[str, Any]] = []
+        c.subscribe(got.append)
+        flowing(fake, got, 0.0)
+        start = len(got)
+        for _ in range(5):
+            held: list[tuple[float, int]] = []
+            for k in range(40):
+                t = time.time()
+                if k == 20:  # the retransmission: the held joints arrive in a burst
+                    for stamp, seq in held:
+                        fake.pubs["joints"].put(Joints(stamp, seq, list(Q)).encode())
+                hold = 10 <= k < 20
+                fake.send(t, joints=not hold)
+                if hold:
+                    held.append((t, fake.seq))
+                time.sleep(0.01)
+        time.sleep(0.3)
+        status = status_of(session)
+    during = got[start:]
+    with_held = [m for m in during if "joints" in m["held"]]
+    for m in during:
+        assert m["age"]["joints"] <= max_hold + 1e-9, m["age"]
+        assert ("joints" in m["held"]) == (m["age"]["joints"] > 0.05), m["age"]
+    print(f"max_hold {max_hold}: {len(during)} sets, {len(with_held)} with held joints")
+    if max_hold > 0.1:
+        assert with_held, "no set used the held joints"
+    else:
+        assert not with_held and status["counters"]["sets_skipped_stale"] > 0
+
+
+def test_params_that_cannot_be_served_are_refused(router: str, quality: Proc) -> None:
+    with Client(RIG, [router]) as c, client(router) as session:
+        with pytest.raises(QueryError, match="volume with 64 edges"):
+            c.params(edges=64, measures=["volume"])
+        with pytest.raises(QueryError, match="max_rate 200"):
+            c.params(measures=["volume"])
+        session.put(f"graspq/{RIG}/quality/params", json.dumps({"edges": 64, "measures": ["volume"]}))
+
+        def refused() -> dict[str, Any] | None:
+            status = status_of(session)
+            return status if status["counters"]["dropped"].get("refused_params", 0) >= 3 else None
+
+        status = wait_for(refused, timeout=10)
+        assert c.params() == {"mu": MU, "edges": 6, "rho": 1.0, "measures": []}
+    assert status["params"]["measures"] == [] and status["state"] != "error"
+
+
+def test_sets_that_all_fail_make_the_state_say_why(router: str) -> None:
+    """Params that fail every set (here given past the check that refuses them) must not leave
+    the status saying ``running`` while no metrics come."""
+    palm = pose_matrix(PALM_POS, PALM_QUAT)
+    config = QualityConfig(
+        rig=RIG,
+        zenoh=ZenohOptions(mode="client", connect=[router]),
+        params=QualityParams(edges=64, measures=("volume",)),
+    )
+    config.contact.palm_in_tracker = palm
+    with Service("quality", config) as svc:
+        pipeline = QualityPipeline(svc, config)
+        pipeline._metrics_pub = svc.publisher(svc.keys.metrics)
+        t = time.time()
+        pipeline.joints.add(t, 1, np.asarray(Q))
+        pipeline.pose.add(t, 1, np.asarray(OBJ_POS + OBJ_QUAT))
+        svc.set_state("running")
+        for k in range(FAIL_RUN):
+            pipeline._score(Forces(t + 0.001 * (k + 1), k + 1, FORCES))
+        status = svc.status()
+        assert status["state"] == "error" and "every set fails" in status["detail"], status
+        assert "volume" in status["detail"] and status["counters"]["dropped"]["quality_error"] == FAIL_RUN
+        pipeline.params = QualityParams()
+        pipeline._score(Forces(t + 0.02, FAIL_RUN + 1, FORCES))
+        assert svc.state == "running" and svc.counters.get("published") == 1
+
+
+def params_when_up(c: Client) -> dict[str, Any]:
+    """The params, once the queryable is declared (status answers a moment before it)."""
+
+    def answered() -> dict[str, Any] | None:
+        try:
+            return c.params(timeout=2.0)
+        except QueryError as exc:
+            if "no reply" not in str(exc):
+                raise
+            return None
+
+    return dict(wait_for(answered, timeout=20))
+
+
+@pytest.mark.timeout(240)
+def test_run_time_params_survive_a_restart(router: str, tmp_path: Path) -> None:
+    state = tmp_path / "state" / "quality.json"
+    with run_quality(router, tmp_path) as proc:
+        with Client(RIG, [router]) as c:
+            params_when_up(c)
+            assert c.params(mu=0.3, edges=8)["mu"] == 0.3
+        assert proc.stop() == 0, proc.output()
+    saved = json.loads(state.read_text())
+    assert saved["params"]["mu"] == 0.3 and saved["params"]["edges"] == 8
+    assert [p.name for p in state.parent.iterdir()] == [state.name]  # no temporary file left
+    with run_quality(router, tmp_path) as proc, Client(RIG, [router]) as c:
+        assert params_when_up(c) == {"mu": 0.3, "edges": 8, "rho": 1.0, "measures": []}
+        assert c.status("quality")["params_source"] == f"state file {state}"
+        assert "resumed the run-time params" in proc.output()
+    state.write_text("{not json")  # a file this service did not write: named, and the config's used
+    with run_quality(router, tmp_path) as proc, Client(RIG, [router]) as c:
+        assert params_when_up(c)["mu"] == MU
+        assert "saved params not used" in proc.output() and str(state) in proc.output()
+
+
+def test_oversized_deep_and_odd_inputs_are_answered_and_counted(router: str, quality: Proc) -> None:
+    """Nothing a client sends raises out of a callback: each bad input gets an error reply (a
+    query) or is dropped (a put), and is counted under its own reason."""
+    json_enc, msgpack_enc = zenoh.Encoding("application/json"), zenoh.Encoding(ENCODING)
+    cases = [
+        ("evaluate", "[" * 20_000 + "]" * 20_000, json_enc, "nested"),  # 40 KB, under the 64 KiB cap
+        ("evaluate", b"\x81\x91\x01\x02", msgpack_enc, "not msgpack"),  # a map keyed by a list
+        ("evaluate", b"x" * 70_000, json_enc, "limit"),
+        ("params", msgpack.packb({b"mu": 0.3}, use_bin_type=True), msgpack_enc, "keys must be text"),
+        ("params", '{"mu": ' + "[" * 1500 + "]" * 1500 + "}", json_enc, "nested"),
+        ("params", b"x" * 5000, json_enc, "limit"),
+    ]
+    with client(router) as session:
+        for name, payload, encoding, reason in cases:
+            replies = list(session.get(f"graspq/{RIG}/quality/{name}", payload=payload, encoding=encoding, timeout=10))
+            assert len(replies) == 1 and replies[0].err is not None, (name, reason)
+            assert reason in replies[0].err.payload.to_string(), replies[0].err.payload.to_string()
+        session.put(f"graspq/{RIG}/quality/params", "[" * 1500 + "]" * 1500, encoding=json_enc)
+        fake = Fake(session)
+        fake.raw("forces", Forces(time.time(), 1, FORCES, status={"x": "y" * 10_000}).encode())
+        got: list[dict[str, Any]] = []
+        with Client(RIG, [router]) as c:
+            c.subscribe(got.append)
+            flowing(fake, got, 0.0)
+
+        def counted() -> dict[str, Any] | None:
+            dropped = status_of(session)["counters"]["dropped"]
+            return dropped if dropped.get("bad_params", 0) >= 3 and dropped.get("oversized_forces") else None
+
+        dropped = wait_for(counted, timeout=10)
+    assert dropped["bad_evaluate_request"] == 2 and dropped["oversized_evaluate"] == 1, dropped
+    assert dropped["oversized_params_query"] == 1, dropped
+    assert not [reason for reason in dropped if reason.startswith("callback_error")], dropped

@@ -6,7 +6,8 @@ import argparse
 import sys
 
 from common.service import add_common_args, common_config, parse_or_exit, run
-from services.quality.config import build_config, load_yaml
+from common.settings import load_yaml
+from services.quality.config import build_config
 from services.quality.service import QualityConfig
 from services.quality.service import main as service_main
 
@@ -16,6 +17,10 @@ FLAGS = {
     "edges": int,
     "rho": float,
     "max_age": float,
+    "max_hold": float,
+    "max_future": float,
+    "max_past": float,
+    "state_file": str,
     "max_rate": float,
     "history": int,
     "smoothing": str,
@@ -31,6 +36,14 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--rho", type=float, help="torque scale, 1/m (default 1)")
     p.add_argument("--measures", help="extra measures: sigma_min,volume,isotropy")
     p.add_argument("--max-age", type=float, help="s a joints/pose sample may be from the force stamp (0.05)")
+    p.add_argument("--max-hold", type=float, help="s a late stream's newest sample may be held (0.15)")
+    p.add_argument("--max-future", type=float, help="s a stamp may be ahead of this machine's clock (0.5)")
+    p.add_argument("--max-past", type=float, help="s a stamp may be behind this machine's clock (30)")
+    p.add_argument(
+        "--state-file",
+        metavar="FILE",
+        help="run-time params kept here across restarts ('' for none; default $GRASPQ_STATE_DIR/quality-RIG.json)",
+    )
     p.add_argument("--max-rate", type=float, help="Hz, most metrics published per second (100)")
     p.add_argument("--history", type=int, help="metrics kept for history queries (1000)")
     p.add_argument("--smoothing", choices=("none", "mean", "median"), help="force smoothing (none)")
@@ -42,7 +55,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 def build(args: argparse.Namespace) -> QualityConfig:
-    data = load_yaml(args.config)
+    data = load_yaml(args.config) if args.config else {}
     for name in FLAGS:
         value = getattr(args, name)
         if value is not None:

@@ -6,7 +6,18 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from common.messages import FINGERS
+from services.quality.evaluate import MAX_VOLUME_POINTS
+
 KNOWN_MEASURES = ("sigma_min", "volume", "isotropy")
+#: Hz: the volume measure takes seconds a set (Qhull over (edges + 1)^contacts points; measured in
+#: docs/quality-service.md), so a service serves it only at this rate or below
+VOLUME_MAX_RATE = 0.2
+
+
+class Unservable(ValueError):
+    """Params that are valid but that the service cannot serve (every set would fail, or not at
+    its rate); the text names the field and the reason."""
 
 
 @dataclass(frozen=True)
@@ -45,3 +56,24 @@ class QualityParams:
         if not isinstance(measures, list | tuple) or any(m not in KNOWN_MEASURES for m in measures):
             raise ValueError(f"measures: expected a list from {KNOWN_MEASURES}, got {measures!r}")
         return QualityParams(float(mu), int(edges), float(rho), tuple(measures))
+
+    def check_servable(self, max_rate: float, contacts: int = len(FINGERS)) -> None:
+        """Unservable (naming the field) when these params would fail every set with ``contacts``
+        contacts, or cannot be served at ``max_rate`` Hz; the service refuses such params rather
+        than publish nothing while it says it runs."""
+        if "volume" not in self.measures:
+            return
+        points = (self.edges + 1) ** contacts
+        if points > MAX_VOLUME_POINTS:
+            most = next(e for e in range(64, 2, -1) if (e + 1) ** contacts <= MAX_VOLUME_POINTS)
+            raise Unservable(
+                f"measures: volume with {self.edges} edges enumerates {self.edges + 1}^{contacts} = {points:,} "
+                f"points for {contacts} contacts, more than {MAX_VOLUME_POINTS:,}, so every such set would fail "
+                f"(use edges <= {most} with volume)"
+            )
+        if max_rate > VOLUME_MAX_RATE:
+            raise Unservable(
+                f"measures: volume takes seconds a set, so it cannot be served at max_rate {max_rate:g} Hz "
+                f"(at most {VOLUME_MAX_RATE:g} Hz; ask quality/evaluate for it, or run a service with "
+                f"max_rate <= {VOLUME_MAX_RATE:g})"
+            )

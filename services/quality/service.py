@@ -9,6 +9,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -16,11 +17,12 @@ import zenoh
 
 from common.messages import ENCODING, FINGERS, Forces, Joints, MessageError, Pose, pack, unpack_map
 from common.service import Service, ServiceConfig
-from common.sync import PoseBuffer, StreamBuffer
+from common.sync import LateRun, PoseBuffer, StampBounds, StreamBuffer
 from services.quality.contacts import Contact, ContactModel, contacts
 from services.quality.history import MetricsRing, parse_history_parameters
-from services.quality.params import QualityParams
+from services.quality.params import QualityParams, Unservable
 from services.quality.score import score
+from services.quality.state import load_params, save_params
 from services.quality.warm_up import warm_up
 
 STREAMS = ("joints", "forces", "pose")
@@ -29,6 +31,10 @@ CHANNEL = 1024  # samples each input channel holds for the worker (a second of f
 #: publisher (its seq starts again), not a loss
 MAX_SEQ_GAP = 100_000
 WATCH_PERIOD = 0.1  # s between checks for silent streams
+#: sets failing in a row (or for a second) that make the state ``error``: one odd set is a bad
+#: sample, a run of them is the params or the rig
+FAIL_RUN = 10
+MAX_DEPTH = 32  # nesting levels accepted in a query's payload (a grasp needs 3)
 
 
 @dataclass
@@ -37,7 +43,11 @@ class QualityConfig(ServiceConfig):
 
     params: QualityParams = field(default_factory=QualityParams)
     contact: ContactModel = field(default_factory=ContactModel)
-    max_age: float = 0.05  # s: joints and pose must be this close to the force stamp
+    max_age: float = 0.05  # s: joints and pose this close to the force stamp are fresh
+    max_hold: float = 0.15  # s: a late stream's newest sample is held this long (metrics list it in `held`)
+    max_future: float = 0.5  # s a stamp may be ahead of this machine's clock
+    max_past: float = 30.0  # s a stamp may be behind it
+    state_file: Path | None = None  # run-time params kept across restarts (None: not kept)
     max_rate: float = 100.0  # Hz: metrics published at most this often
     queue: int = 4  # force samples that may wait for the worker (it catches up after a stall)
     history: int = 1000  # metrics kept for history queries
@@ -47,25 +57,55 @@ class QualityConfig(ServiceConfig):
     hand_pose_key: str | None = None  # tracker key of a receiver on the hand, if one is used
     palm_in_hand_receiver: np.ndarray = field(default_factory=lambda: np.eye(4))
     max_request: int = 65536  # bytes accepted by the evaluate query
+    max_sample: int = 8192  # bytes accepted of a joints, forces or pose sample
+    max_params: int = 4096  # bytes accepted of a params put or query
 
 
 def decode_request(query: zenoh.Query, cap: int) -> tuple[Any, bool]:
     """A query's payload as an object, and whether it came as JSON; ValueError gives the reason."""
     if query.payload is None:
         raise ValueError("payload: missing (send a grasp description)")
-    raw = query.payload.to_bytes()
+    encoding = str(query.encoding) if query.encoding is not None else ""
+    return decode_payload(query.payload.to_bytes(), encoding, cap)
+
+
+def decode_payload(raw: bytes, encoding: str, cap: int) -> tuple[Any, bool]:
+    """JSON or msgpack (by ``encoding``) of at most ``cap`` bytes, nested at most MAX_DEPTH deep,
+    maps keyed by text; and whether it was JSON. ValueError gives the reason."""
     if len(raw) > cap:
         raise ValueError(f"payload: {len(raw)} bytes is over the {cap}-byte limit")
-    encoding = str(query.encoding) if query.encoding is not None else ""
     if encoding.startswith("application/msgpack"):
         try:
-            return unpack_map(raw), False
+            obj, as_json = unpack_map(raw), False
         except MessageError as exc:
             raise ValueError(str(exc)) from None
-    try:
-        return json.loads(raw), True
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"payload: not JSON ({exc})") from None
+    else:
+        try:
+            obj, as_json = json.loads(raw), True
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"payload: not JSON ({exc})") from None
+        except RecursionError:
+            raise ValueError(f"payload: nested more than {MAX_DEPTH} levels deep") from None
+    check_plain(obj)
+    return obj, as_json
+
+
+def check_plain(obj: Any) -> None:
+    """ValueError unless ``obj`` nests at most MAX_DEPTH levels and every map key is text (msgpack
+    also allows bytes keys, which the field checks would compare with text). Iterative: a deep
+    payload must not reach the recursion limit here either."""
+    stack: list[tuple[Any, int]] = [(obj, 0)]
+    while stack:
+        item, depth = stack.pop()
+        if depth > MAX_DEPTH:
+            raise ValueError(f"payload: nested more than {MAX_DEPTH} levels deep")
+        if isinstance(item, dict):
+            for key, value in item.items():
+                if not isinstance(key, str):
+                    raise ValueError(f"payload: map keys must be text, got {type(key).__name__}")
+                stack.append((value, depth + 1))
+        elif isinstance(item, list | tuple):
+            stack.extend((value, depth + 1) for value in item)
 
 
 def next_sample(pending: deque[Forces], interval: float) -> tuple[Forces | None, int]:
@@ -110,7 +150,16 @@ class QualityPipeline:
         self._drain_lock = threading.Lock()  # the worker, or the watch while forces are silent
         self._worker: threading.Thread | None = None
         self._failure: BaseException | None = None
-        self._last_rx: dict[str, float] = {}
+        self._last_rx: dict[str, float] = {}  # monotonic time of each stream's last sample
+        self._last_ok: dict[str, float] = {}  # and of its last sample taken into its buffer
+        self._refused: dict[str, str] = {}  # why a stream's newest samples were refused
+        self.bounds = StampBounds(config.max_future, config.max_past)
+        self._late = {s: LateRun() for s in (*STREAMS, "hand_pose")}
+        self._failing_since: float | None = None  # monotonic time of the first of the failing sets
+        self._failures = 0
+        self._slow = 0.0  # s: a running mean of the recent sets' compute time
+        self.params_source = "config"
+        self._params_lock = threading.Lock()  # a put and a query may change the params together
         self._ages: dict[str, float | None] = dict.fromkeys(STREAMS)
         self._seq = 0
         self._next_time = 0.0
@@ -136,22 +185,63 @@ class QualityPipeline:
         self._worker_inputs = [*self._inputs, (forces.handler, self.on_forces)]
 
     def _received(self, stream: str, sample: zenoh.Sample, cls: type[Any]) -> Any:
-        self.svc.counters.inc("received")
-        self.svc.counters.inc(f"received_{stream}")
+        """The decoded message, or None when it is dropped: over ``max_sample`` bytes, malformed,
+        or stamped outside the bounds of this machine's clock (never entering a buffer)."""
+        counters = self.svc.counters
+        counters.inc("received")
+        counters.inc(f"received_{stream}")
+        size = len(sample.payload)
+        if size > self.config.max_sample:
+            counters.drop(f"oversized_{stream}", f"{size} bytes (limit {self.config.max_sample})", self.svc.log)
+            return None
         try:
             msg = cls.decode(sample.payload.to_bytes())
         except MessageError as exc:
-            self.svc.counters.drop(f"malformed_{stream}", str(exc), self.svc.log)
+            counters.drop(f"malformed_{stream}", str(exc), self.svc.log)
             return None
         self._last_rx[stream] = time.monotonic()
+        now = time.time()
+        bound = self.bounds.check(msg.stamp, now)
+        if bound is not None:
+            offset = msg.stamp - now
+            limit = self.bounds.max_future if bound == "future" else self.bounds.max_past
+            side = "ahead of" if bound == "future" else "behind"
+            why = f"{stream} dropped as {bound}_{stream}: stamps {abs(offset):.3f} s {side} this machine's clock"
+            self._refused[stream] = f"{why} (max_{bound} {limit:g} s; are the clocks synchronised?)"
+            counters.drop(f"{bound}_{stream}", why, self.svc.log)
+            return None
         return msg
 
+    def _accepted(self, stream: str) -> None:
+        self._last_ok[stream] = time.monotonic()
+        self._refused.pop(stream, None)
+
+    def _clock_step(self, stream: str, newest: float | None, stamp: float) -> None:
+        back = f"{newest - stamp:.3f} s " if newest is not None else ""
+        self.svc.counters.inc(f"clock_step_{stream}")
+        self.svc.log.warning(
+            "%s: %d samples in a row older than the newest (%sback): the sender's clock stepped; starting again",
+            stream,
+            self._late[stream].limit,
+            back,
+        )
+
     def _store(self, stream: str, buffer: StreamBuffer, stamp: float, seq: int, value: np.ndarray) -> None:
+        newest = buffer.newest_stamp()
         outcome = buffer.add(stamp, seq, value)
+        if outcome == "ok":
+            self._late[stream].ok()
+        elif self._late[stream].late():  # a run of late samples: the sender's clock stepped back
+            buffer.clear()
+            buffer.add(stamp, seq, value)
+            self._clock_step(stream, newest, stamp)
+            outcome = "ok"
         if outcome in ("duplicate", "too_old"):
             self.svc.counters.drop(f"{outcome}_{stream}", f"stamp {stamp}", self.svc.log)
-        elif outcome == "reordered":
+            return
+        if outcome == "reordered":
             self.svc.counters.inc(f"reordered_{stream}")
+        self._accepted(stream)
 
     def on_joints(self, sample: zenoh.Sample) -> None:
         msg = self._received("joints", sample, Joints)
@@ -175,9 +265,16 @@ class QualityPipeline:
         if msg is None:
             return
         if self._recent and msg.stamp <= self._recent[-1].stamp:
-            reason = "duplicate_forces" if msg.stamp == self._recent[-1].stamp else "late_forces"
-            self.svc.counters.drop(reason, f"stamp {msg.stamp}", self.svc.log)
-            return
+            if not self._late["forces"].late():
+                reason = "duplicate_forces" if msg.stamp == self._recent[-1].stamp else "late_forces"
+                self.svc.counters.drop(reason, f"stamp {msg.stamp}", self.svc.log)
+                return
+            self._clock_step("forces", self._recent[-1].stamp, msg.stamp)  # and start again from it
+            self._recent.clear()
+            self._pending.clear()
+        else:
+            self._late["forces"].ok()
+        self._accepted("forces")
         if self._recent and 1 < msg.seq - self._recent[-1].seq <= MAX_SEQ_GAP:
             gap = msg.seq - self._recent[-1].seq - 1  # lost on the way: network, publisher or channel
             self.svc.counters.drop("missing_forces", f"seq {self._recent[-1].seq} then {msg.seq}", self.svc.log, gap)
@@ -197,23 +294,62 @@ class QualityPipeline:
                     sample = handler.try_recv()
                     if sample is None:
                         break
-                    on(sample)
+                    try:
+                        on(sample)
+                    except Exception as exc:  # a bad sample must not end the worker
+                        name = f"callback_error_{on.__name__.removeprefix('on_')}"
+                        self.svc.counters.drop(name, f"{type(exc).__name__}: {exc}"[:200], self.svc.log)
 
     def on_params(self, sample: zenoh.Sample) -> None:
         try:
-            changes = (
-                json.loads(sample.payload.to_bytes())
-                if not str(sample.encoding).startswith("application/msgpack")
-                else unpack_map(sample.payload.to_bytes())
-            )
+            changes, _ = decode_payload(sample.payload.to_bytes(), str(sample.encoding), self.config.max_params)
             self.set_params(changes)
-        except (ValueError, MessageError) as exc:
+        except Unservable as exc:
+            self.svc.counters.drop("refused_params", str(exc), self.svc.log)
+        except ValueError as exc:
             self.svc.counters.drop("bad_params", str(exc), self.svc.log)
 
     def set_params(self, changes: dict[str, Any]) -> QualityParams:
-        self.params = self.params.updated(changes)
-        self.svc.log.info("params now %s", self.params.to_map())
-        return self.params
+        """Apply ``changes`` and keep them in the state file; ValueError (Unservable for params
+        the service cannot serve) names the field and changes nothing."""
+        with self._params_lock:
+            params = self.params.updated(changes)
+            params.check_servable(self.config.max_rate)
+            self.params = params
+            self.params_source = "run time"
+            self.svc.log.info("params now %s", params.to_map())
+            self._save(params)
+        return params
+
+    def _save(self, params: QualityParams) -> None:
+        path = self.config.state_file
+        if path is None:
+            return
+        try:
+            save_params(path, params.to_map())
+        except OSError as exc:  # the params still apply; only a restart would lose them
+            self.svc.counters.inc("state_not_saved")
+            self.svc.log.warning("params not saved to %s (%s): a restart goes back to the config's", path, exc)
+
+    def resume(self) -> None:
+        """Take the params saved by an earlier run, if any (they were set at run time, after the
+        config was written); a state file that cannot be used is named and left as it is."""
+        path = self.config.state_file
+        if path is None:
+            return
+        try:
+            saved = load_params(path)
+            if saved is None:
+                self.svc.log.info("no saved params in %s: using the config's", path)
+                return
+            params = self.config.params.updated(saved)
+            params.check_servable(self.config.max_rate)
+        except ValueError as exc:
+            self.svc.log.warning("saved params not used (%s): using the config's", exc)
+            return
+        self.params = params
+        self.params_source = f"state file {path}"
+        self.svc.log.info("resumed the run-time params saved in %s: %s", path, params.to_map())
 
     # queries ----------------------------------------------------------------------------------
     def _reply(self, query: zenoh.Query, name: str, obj: Any, as_json: bool = False) -> None:
@@ -254,9 +390,11 @@ class QualityPipeline:
     def on_params_query(self, query: zenoh.Query) -> None:
         try:
             if query.payload is not None and query.payload.to_bytes():
-                changes, _ = decode_request(query, self.config.max_request)
+                changes, _ = decode_request(query, self.config.max_params)
                 self.set_params(changes)
         except ValueError as exc:
+            reason = "refused_params" if isinstance(exc, Unservable) else "bad_params"
+            self.svc.counters.drop(reason, str(exc), self.svc.log)
             query.reply_err(str(exc))
             return
         self._reply(query, "params", self.params.to_map())
@@ -271,7 +409,9 @@ class QualityPipeline:
         return {
             s: {
                 "last_received_s_ago": (now - self._last_rx[s]) if s in self._last_rx else None,
+                "last_accepted_s_ago": (now - self._last_ok[s]) if s in self._last_ok else None,
                 "age_at_last_set": self._ages.get(s),
+                "refused": self._refused.get(s),
             }
             for s in (*STREAMS, "hand_pose")
             if s != "hand_pose" or self.config.hand_pose_key
@@ -290,8 +430,13 @@ class QualityPipeline:
 
     def form_set(self, forces: Forces) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, dict[str, float]] | None:
         """Joints, pose (and the tracked palm) at the force stamp with the ages used, or None (and
-        status says which stream is stale)."""
-        t, bound = forces.stamp, self.config.max_age
+        status says which stream is stale).
+
+        Data within ``max_age`` of the force stamp is fresh; a late stream (a TCP retransmission
+        holds it while the forces come on another link) has its newest sample held up to
+        ``max_hold``, and the set lists it in ``held``, rather than waiting for the retransmission;
+        older than that, the stream is stale and no set is formed."""
+        t, bound = forces.stamp, max(self.config.max_hold, self.config.max_age)
         q = self.joints.sample(t, bound)
         pose = self.pose.sample(t, bound)
         hand = self.hand_pose.sample(t, bound) if self.config.hand_pose_key else None
@@ -300,17 +445,23 @@ class QualityPipeline:
             "forces": 0.0,
             "pose": pose.age if pose else None,
         }
-        stale = [name for name, s in (("joints", q), ("pose", pose)) if s is None]
-        if self.config.hand_pose_key and hand is None:
-            stale.append("hand_pose")
+        buffers = {"joints": (q, self.joints), "pose": (pose, self.pose)}
+        if self.config.hand_pose_key:
+            buffers["hand_pose"] = (hand, self.hand_pose)
+        stale = [name for name, (s, _) in buffers.items() if s is None]
         if stale:
-            newest = {"joints": self.joints.newest_stamp(), "pose": self.pose.newest_stamp()}
             parts = []
             for name in stale:
-                last = newest.get(name)
-                parts.append(f"{name} stale ({t - last:.3f} s old)" if last is not None else f"{name} stale (none)")
-            detail = ", ".join(parts)
-            self.svc.set_state("stale", detail)
+                last = buffers[name][1].newest_stamp()
+                if last is None:
+                    part = f"{name} stale (none)"
+                elif t >= last:
+                    part = f"{name} stale ({t - last:.3f} s old)"
+                else:
+                    part = f"{name} stale (no sample within {bound:g} s of the force stamp)"
+                refused = self._refused.get(name)
+                parts.append(f"{part}: {refused}" if refused else part)
+            self.svc.set_state("stale", ", ".join(parts))
             self.svc.counters.inc("sets_skipped_stale")
             return None
         assert q is not None and pose is not None
@@ -319,7 +470,10 @@ class QualityPipeline:
             from services.quality.contacts import pose_matrix
 
             palm = pose_matrix(hand.value[:3], hand.value[3:]) @ self.config.palm_in_hand_receiver
-        return q.value, pose.value, palm, {"joints": q.age, "pose": pose.age}
+        ages = {"joints": q.age, "pose": pose.age}
+        if hand is not None:
+            ages["hand_pose"] = hand.age
+        return q.value, pose.value, palm, ages
 
     def process(self, forces: Forces) -> dict[str, Any] | None:
         """Metrics of the set at this force sample, or None when a stream is stale."""
@@ -341,10 +495,10 @@ class QualityPipeline:
             "fingers": states,
             "overload": forces.overload or {},
             "params": self._map_of(params),
-            "age": {"joints": ages["joints"], "pose": ages["pose"], "set": time.time() - forces.stamp},
+            "age": {**ages, "set": time.time() - forces.stamp},
+            "held": [name for name, age in ages.items() if age > self.config.max_age],
             "compute_time": time.perf_counter() - started,
         }
-        self.svc.set_state("running")
         return metrics
 
     def _map_of(self, params: QualityParams) -> dict[str, Any]:
@@ -385,11 +539,37 @@ class QualityPipeline:
             metrics = self.process(forces)
         except (ValueError, np.linalg.LinAlgError) as exc:
             self.svc.counters.drop("quality_error", str(exc), self.svc.log)
+            self._failed(str(exc))
             return
         if metrics is not None:
             self.ring.add(metrics)
             assert self._metrics_pub is not None
             self.svc.publish(self._metrics_pub, metrics)
+            self._served(metrics)
+
+    def _failed(self, reason: str) -> None:
+        """A set raised: after FAIL_RUN in a row, or failures for a second, the state says so."""
+        now = time.monotonic()
+        if self._failing_since is None:
+            self._failing_since, self._failures = now, 0
+        self._failures += 1
+        failing_for = now - self._failing_since
+        if self._failures >= FAIL_RUN or failing_for >= 1.0:
+            detail = f"no metrics: every set fails ({self._failures} in {failing_for:.1f} s, quality_error): {reason}"
+            self.svc.set_state("error", detail)
+
+    def _served(self, metrics: dict[str, Any]) -> None:
+        """State after a published set: running (saying which streams were held), or degraded when
+        the sets take so long that ``max_rate`` is far from being kept."""
+        self._failing_since = None
+        self._slow = 0.8 * self._slow + 0.2 * metrics["compute_time"]
+        interval = 1.0 / self.config.max_rate
+        notes = [f"holding {name} {metrics['age'][name]:.3f} s (late stream)" for name in metrics["held"]]
+        if self._slow > max(2.0 * interval, 0.05):
+            rate = f"a set takes {self._slow:.2f} s, so metrics come at most {1.0 / self._slow:.2g} Hz"
+            self.svc.set_state("degraded", f"{rate} of max_rate {self.config.max_rate:g} Hz")
+        else:
+            self.svc.set_state("running", ", ".join(notes))
 
     def _take(self) -> Forces | None:
         """The next force sample to score once the rate allows one (:func:`next_sample`), else
@@ -415,15 +595,21 @@ class QualityPipeline:
         """Every WATCH_PERIOD: while the forces are silent the worker waits in their channel, so
         the other streams are taken from theirs here (their status stays current), and status
         says which streams send nothing."""
-        if time.monotonic() - self._last_rx.get("forces", -1e9) > WATCH_PERIOD:
+        if time.monotonic() - self._last_ok.get("forces", -1e9) > WATCH_PERIOD:
             self._drain(forces=False)
             self._check_silence()
 
     def _check_silence(self) -> None:
+        """Streams with nothing taken for a second: status names them, and says why when their
+        samples come but are refused (their stamps out of bounds, ...)."""
         now = time.monotonic()
-        silent = [s for s in STREAMS if now - self._last_rx.get(s, -1e9) > max(1.0, 10 * self.config.max_age)]
-        if silent:
-            self.svc.set_state("stale", "no data on " + ", ".join(silent))
+        silent = [s for s in STREAMS if now - self._last_ok.get(s, -1e9) > max(1.0, 10 * self.config.max_age)]
+        if not silent:
+            return
+        refused = [s for s in silent if s in self._refused and now - self._last_rx.get(s, -1e9) <= 1.0]
+        quiet = [s for s in silent if s not in refused]
+        parts = (["no data on " + ", ".join(quiet)] if quiet else []) + [self._refused[s] for s in refused]
+        self.svc.set_state("stale", "; ".join(parts))
 
 
 def contact_map(contact: Contact) -> dict[str, Any]:
@@ -443,16 +629,19 @@ def main(config: QualityConfig) -> int:
     gc.freeze()
     with Service("quality", config) as svc:
         pipeline = QualityPipeline(svc, config)
+        pipeline.resume()
         keys = svc.keys
-        session = svc.session
-        pipeline.subscribe(session)
-        svc.declare(session.declare_subscriber(keys.of("quality", "params"), pipeline.on_params))
-        svc.declare(session.declare_queryable(keys.of("quality", "params"), pipeline.on_params_query))
-        svc.declare(session.declare_queryable(keys.of("quality", "latest"), pipeline.on_latest))
-        svc.declare(session.declare_queryable(keys.of("quality", "history"), pipeline.on_history))
-        svc.declare(session.declare_queryable(keys.of("quality", "evaluate"), pipeline.on_evaluate))
+        pipeline.subscribe(svc.session)
+        small = config.max_params
+        svc.subscribe(keys.of("quality", "params"), pipeline.on_params, name="params", max_bytes=small)
+        svc.queryable(keys.of("quality", "params"), pipeline.on_params_query, name="params_query", max_bytes=small)
+        svc.queryable(keys.of("quality", "latest"), pipeline.on_latest, name="latest", max_bytes=small)
+        svc.queryable(keys.of("quality", "history"), pipeline.on_history, name="history", max_bytes=small)
+        evaluate_cap = config.max_request
+        svc.queryable(keys.of("quality", "evaluate"), pipeline.on_evaluate, name="evaluate", max_bytes=evaluate_cap)
         svc.add_status("streams", pipeline.stream_status)
         svc.add_status("params", lambda: pipeline.params.to_map())
+        svc.add_status("params_source", lambda: pipeline.params_source)
         svc.set_device(
             fingers=list(FINGERS),
             hand=config.contact.hand.side if hasattr(config.contact.hand, "side") else "right",
