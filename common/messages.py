@@ -219,9 +219,73 @@ class Pose(Message):
         return cls(stamp, seq, position, orientation, station)
 
 
+CONTACT_STATES = ("contact", "no_contact", "outside_valid_region", "no_data")
+
+
+def _case(value: Any, name: str) -> dict[str, Any]:
+    """A ``unit``/``measured`` block: ``q_lrw`` and ``q_lrw_sum`` numbers, ``force_closure`` a bool;
+    any further field (``volume``, ``force_closure_sum``, added later) a number or a bool."""
+    if not isinstance(value, dict):
+        raise MessageError(f"{name}: expected a map of q_lrw, q_lrw_sum, force_closure, got {type(value).__name__}")
+    for key in ("q_lrw", "q_lrw_sum"):
+        number(required_in(value, key, name), f"{name}.{key}")
+    if not isinstance(required_in(value, "force_closure", name), bool):
+        raise MessageError(f"{name}.force_closure: expected true or false")
+    for key, item in value.items():
+        if not isinstance(key, str):
+            raise MessageError(f"{name}: field names must be text")
+        if not isinstance(item, bool):
+            number(item, f"{name}.{key}")
+    return value
+
+
+def required_in(obj: Mapping[str, Any], name: str, where: str) -> Any:
+    if name not in obj:
+        raise MessageError(f"{where}.{name}: missing")
+    return obj[name]
+
+
+def _contacts(value: Any) -> None:
+    if not isinstance(value, list):
+        raise MessageError(f"contacts: expected a list, got {type(value).__name__}")
+    for i, contact in enumerate(value):
+        where = f"contacts[{i}]"
+        if not isinstance(contact, dict):
+            raise MessageError(f"{where}: expected a map of finger, position, force, angle")
+        if required_in(contact, "finger", where) not in FINGERS:
+            raise MessageError(f"{where}.finger: expected one of {FINGERS}")
+        vector(required_in(contact, "position", where), f"{where}.position", 3)
+        vector(required_in(contact, "force", where), f"{where}.force", 3)
+        if contact.get("angle") is not None:
+            number(contact["angle"], f"{where}.angle")
+
+
+def _fingers(value: Any) -> None:
+    if not isinstance(value, dict):
+        raise MessageError(f"fingers: expected a map of finger to state, got {type(value).__name__}")
+    for finger, state in value.items():
+        if finger not in FINGERS:
+            raise MessageError(f"fingers: unknown finger {finger!r} (expected one of {FINGERS})")
+        if state not in CONTACT_STATES:
+            raise MessageError(f"fingers.{finger}: expected one of {CONTACT_STATES}, got {state!r}")
+
+
+def _numbers_map(value: Any, name: str) -> None:
+    """A map of text to a number or null (``age``)."""
+    if not isinstance(value, dict):
+        raise MessageError(f"{name}: expected a map, got {type(value).__name__}")
+    for key, item in value.items():
+        if not isinstance(key, str):
+            raise MessageError(f"{name}: field names must be text")
+        if item is not None:
+            number(item, f"{name}.{key}")
+
+
 @dataclass
 class Metrics(Message):
-    """``graspq/<rig>/quality/metrics``: see docs/protocol.md; the body is checked loosely here."""
+    """``graspq/<rig>/quality/metrics``: see docs/protocol.md. The documented fields are checked
+    (``unit``, ``measured``, ``contacts``, ``fingers``, ``age``, ...); fields added by a later
+    version pass as they are."""
 
     KIND: ClassVar[str] = "metrics"
     data: dict[str, Any] = field(default_factory=dict)
@@ -233,6 +297,21 @@ class Metrics(Message):
     def from_map(cls, obj: Mapping[str, Any]) -> Metrics:
         stamp, seq = header(obj)
         data = {k: v for k, v in obj.items() if k not in ("v", "stamp", "seq")}
-        if "unit" not in data:
-            raise MessageError("unit: missing")
+        _case(required(data, "unit"), "unit")
+        if data.get("measured") is not None:
+            _case(data["measured"], "measured")
+        if "contacts" in data:
+            _contacts(data["contacts"])
+        if "fingers" in data:
+            _fingers(data["fingers"])
+        for name in ("overload", "params"):
+            optional_map(data.get(name), name)
+        if "age" in data:
+            _numbers_map(data["age"], "age")
+        held = data.get("held")
+        if held is not None and (not isinstance(held, list) or any(not isinstance(s, str) for s in held)):
+            raise MessageError("held: expected a list of stream names")
+        for name in ("compute_time", "sigma_min", "isotropy"):
+            if data.get(name) is not None:
+                number(data[name], name)
         return cls(stamp, seq, data)

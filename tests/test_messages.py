@@ -109,7 +109,7 @@ def test_bad_pose() -> None:
 
 
 def test_metrics_needs_unit() -> None:
-    ok = Metrics(1.0, 1, {"unit": {"q_lrw": 0.1}})
+    ok = Metrics(1.0, 1, {"unit": {"q_lrw": 0.1, "q_lrw_sum": 0.05, "force_closure": True}})
     assert Metrics.decode(ok.encode()).data["unit"]["q_lrw"] == 0.1
     with pytest.raises(MessageError, match="unit"):
         Metrics.decode(pack({"v": 1, "stamp": 1.0, "seq": 1}))
