@@ -52,8 +52,8 @@ def percentile(values: list[float], q: float) -> float:
 def main() -> int:
     seconds = float(sys.argv[1]) if len(sys.argv) > 1 else 5.0
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = spawn("-m", "common.router", "--listen", endpoint)
-    service = spawn("-m", "services.tactile", "--sim", "--connect", endpoint, "--rig", "bench")
+    router = spawn("-m", "common.router", "--listen", endpoint, "--no-auth")
+    service = spawn("-m", "services.tactile", "--sim", "--connect", endpoint, "--rig", "bench", "--state-file", "")
     lock = threading.Lock()
     received: list[tuple[float, float, int]] = []
     try:

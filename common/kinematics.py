@@ -64,8 +64,10 @@ class SensorMount:
 
     ``xyz`` is the dome centre in the distal link frame (``link_3.0``, ``link_7.0``,
     ``link_11.0``, ``link_15.0``: origin on the last joint, +z out along the phalanx) and ``rpy``
-    the sensor axes (URDF convention). Default: the dome centre on the URDF tip frame (centre of
-    the tip hemisphere) with the sensor axes equal to the distal link axes; a lab measures its own.
+    the sensor axes (URDF convention; the sensor's +z points out of the dome). Default: the dome
+    centre on the URDF tip frame (centre of the tip hemisphere) with the sensor axes equal to the
+    distal link axes, a placeholder; a lab measures its own (``graspq calibrate mounts``,
+    docs/hardware.md). :func:`adapter_mounts` is the one public Allegro + OptoForce build.
     """
 
     xyz: tuple[float, float, float]
@@ -88,6 +90,31 @@ def default_mounts() -> dict[str, SensorMount]:
         "ring": SensorMount((0.0, 0.0, FINGER_TIP_Z)),
         "thumb": SensorMount((0.0, 0.0, THUMB_TIP_Z)),
     }
+
+
+#: The ARQ-CRISP adapter build (ARQ-CRISP/ur5_allegro_moveit ``models/allegro_optoforce_right.xacro``
+#: with ARQ-CRISP/optoforce_publisher ``model/optoforce-omd.xacro``): distal link -> adapter at
+#: z = 0.0157 m (thumb x 0.001, z 0.0313), rpy (0, 0, 3.14); adapter -> OMD at (0.00265, 0, 0.0083),
+#: rpy (0, -0.79, 0); OMD -> ``link_N_tip`` 0.016 m along its +z. The dome centre is one dome
+#: radius below that tip point; docs/hardware.md shows the chain.
+ADAPTER_CHAIN = {
+    "finger": ((0.0, 0.0, 0.0157), (0.0, 0.0, 3.14)),
+    "thumb": ((0.001, 0.0, 0.0313), (0.0, 0.0, 3.14)),
+}
+ADAPTER_TO_OMD = ((0.00265, 0.0, 0.0083), (0.0, -0.79, 0.0))
+OMD_TIP = 0.016
+
+
+def adapter_mounts(dome_radius: float = 0.010) -> dict[str, SensorMount]:
+    """Mounts of the ARQ-CRISP adapter build (see :data:`ADAPTER_CHAIN`): about (1.6, 0, 28.2) mm,
+    thumb (2.6, 0, 43.8) mm, rpy (0, -0.79, 3.14) for a 10 mm dome."""
+    out = {}
+    for name in FINGERS:
+        xyz, rpy = ADAPTER_CHAIN["thumb" if name == "thumb" else "finger"]
+        chain = transform(xyz, rpy) @ transform(*ADAPTER_TO_OMD) @ transform((0.0, 0.0, OMD_TIP - dome_radius))
+        centre = tuple(float(v) for v in chain[:3, 3])
+        out[name] = SensorMount((centre[0], centre[1], centre[2]), (0.0, -0.79, 3.14))
+    return out
 
 
 def mount_matrices(mounts: Mapping[str, SensorMount] | None = None) -> np.ndarray:

@@ -15,9 +15,23 @@ tactile:
   # only: a PLACEHOLDER. Replace with each sensor's sensitivity-report values.
   scale:
     default: [400.9, 400.9, 400.9]
+  # DAQ force -> published force, keyed like `scale`. The DAQ reports the force acting ON the
+  # sensor (a press reads Fz < 0: ARQ-CRISP/optoforce_publisher `invert`, alknemeyer/optoforce
+  # tests/test-data.bin, Stanford SAI2's driver; docs/hardware.md); graspq publishes the force the
+  # fingertip applies (a press is +z), so -1. `graspq calibrate sign` checks it on the rig.
+  sign:
+    default: -1
+  # Optional 3x3 axis map per key (DAQ axes -> sensor frame of config/hand.yaml `mounts`), for a
+  # sensor whose X/Y marks do not match its mount's frame, e.g. turned 90 deg about z:
+  # axes: {thumb: [[0, -1, 0], [1, 0, 0], [0, 0, 1]]}
   # Sample rate in Hz: 1000, 333, 100, 30, 10.
   speed: 1000
   # DAQ low-pass in Hz: 0 (none), 500, 150, 50, 15, 5, 1.5.
   filter: 15
-  # Tare when a port opens (and after every replug).
+  # Tare when a port opens (and after every replug), on the host: only while every sensor reads
+  # less than tare_threshold (N) against the stored offsets; otherwise the stored offsets are kept
+  # (a restart with an object in the hand must not zero the grasp away).
   zero_on_open: true
+  tare_threshold: 0.5
+  # Where the offsets survive restarts; default ~/.local/state/graspq/tactile-<rig>.json ("": none).
+  # state_file: /var/lib/graspq/tactile.json

@@ -135,3 +135,15 @@ def test_bad_shape_and_side_are_refused() -> None:
 def test_clamp_to_limits() -> None:
     q = HandModel.right().clamp(np.full(16, 10.0))
     np.testing.assert_array_equal(q, UPPER)
+
+
+def test_adapter_build_mounts_tilt_the_dome_45_degrees_and_load_from_config() -> None:
+    from common.kinematics import adapter_mounts
+
+    mounts = adapter_mounts()
+    z = mounts["index"].matrix[:3, 2]  # the sensor's +z in the distal link
+    assert np.degrees(np.arccos(z[2])) == pytest.approx(45.3, abs=0.1)  # 0.79 rad off the phalanx
+    assert mounts["index"].xyz == pytest.approx((0.0016, 0.0, 0.0282), abs=5e-5)
+    assert mounts["thumb"].xyz[2] - mounts["index"].xyz[2] == pytest.approx(0.0313 - 0.0157, abs=1e-9)
+    entry = {f: {"xyz": list(m.xyz), "rpy": list(m.rpy)} for f, m in mounts.items()}
+    assert mounts_from_config(entry) == mounts  # the config form round-trips

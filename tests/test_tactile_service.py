@@ -3,15 +3,19 @@ and bad flags rejected with one sentence and exit code 2."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import pytest
 import zenoh
 
-from common.messages import Forces, unpack_map
+from common.messages import FINGERS, Forces, unpack_map
 from services.tactile.__main__ import main as cli_main
 from tests.helpers import ROOT, Proc, client, service_status, wait_for
 
@@ -28,8 +32,9 @@ def zero(session: zenoh.Session, rig: str, clear: bool = False) -> dict[str, obj
     return unpack_map(reply.ok.payload.to_bytes())
 
 
-def test_sim_service_publishes_forces_and_tares_on_query(router: str) -> None:
-    args = ["--sim", "--connect", router, "--rig", "t5", "--no-zero"]
+def test_sim_service_publishes_forces_and_tares_on_query(router: str, tmp_path: Path) -> None:
+    state = tmp_path / "tare.json"
+    args = ["--sim", "--connect", router, "--rig", "t5", "--no-zero", "--state-file", str(state)]
     args += ["--sim-force", "index=0,0,2", "--scale", "index=400.9,400.9,400.9"]
     with Proc("-m", "services.tactile", *args) as proc, client(router) as session:
         lock = threading.Lock()
@@ -51,9 +56,10 @@ def test_sim_service_publishes_forces_and_tares_on_query(router: str) -> None:
                 seqs = [m.seq for m in got]
             assert seqs == sorted(seqs)
 
-            assert zero(session, "t5") == {"ok": True, "zero": True}
+            assert zero(session, "t5") == {"ok": True, "zero": True, "fingers": list(FINGERS)}
             wait_for(lambda: abs(got[-1].fingers["index"][2]) < COUNT, timeout=5)
-            assert zero(session, "t5", clear=True) == {"ok": True, "zero": False}
+            assert json.loads(state.read_text())["offsets"]["index"][2] == pytest.approx(-2 * 400.9, abs=1)
+            assert zero(session, "t5", clear=True) == {"ok": True, "zero": False, "fingers": []}
             wait_for(lambda: got[-1].fingers["index"][2] > 1.9, timeout=5)
 
             status = service_status(router, "t5", "tactile")
@@ -79,6 +85,9 @@ def test_sim_service_publishes_forces_and_tares_on_query(router: str) -> None:
         ([], "ports"),
         (["--sim", "--rig", "a/b"], "--rig"),
         (["--sim", "--config", "/nonexistent.yaml"], "--config"),
+        (["--sim", "--sign", "index=2"], "sign.index"),
+        (["--sim", "--sign", "x"], "--sign"),
+        (["--sim", "--tare-threshold", "0"], "tare_threshold"),
     ],
 )
 def test_bad_flags_exit_2_naming_the_field(flags: list[str], field: str, capsys: pytest.CaptureFixture[str]) -> None:
@@ -136,6 +145,7 @@ def test_in_process_single_channel_daqs_merge_into_one_message(router: str) -> N
         channels=1,
         sim=True,
         zero_on_open=False,
+        state_file="",
         sim_forces={"thumb": [0.0, 0.0, 1.0], "ring": [0.5, 0.0, 0.0]},
         stop=stop,
     )
@@ -162,3 +172,93 @@ def test_in_process_single_channel_daqs_merge_into_one_message(router: str) -> N
             runner.join(timeout=10)
             sub.undeclare()
     assert result == [0]
+
+
+def _run_service(
+    router: str, rig: str, until: Callable[[dict[str, Any]], bool] = lambda _: True, **fields: object
+) -> tuple[list[Forces], dict[str, Any]]:
+    """Run the in-process service until it has published 30 messages and its status satisfies
+    ``until``; the messages and that status."""
+    from common.session import ZenohOptions
+    from services.tactile.service import TactileConfig, main
+
+    stop = threading.Event()
+    config = TactileConfig(rig=rig, zenoh=ZenohOptions(mode="client", connect=[router]), sim=True, stop=stop,
+                           **fields)  # type: ignore[arg-type]  # fmt: skip
+    result: list[int] = []
+    runner = threading.Thread(target=lambda: result.append(main(config)))
+    got: list[Forces] = []
+    with client(router) as session:
+        sub = session.declare_subscriber(
+            f"graspq/{rig}/tactile/forces", lambda s: got.append(Forces.decode(s.payload.to_bytes()))
+        )
+        runner.start()
+        try:
+            wait_for(lambda: len(got) > 30, timeout=20)
+            status = wait_for(
+                lambda: (lambda st: st if until(st) else None)(service_status(router, rig, "tactile")), 15
+            )
+        finally:
+            stop.set()
+            runner.join(timeout=10)
+            sub.undeclare()
+    assert result == [0]
+    return got, status
+
+
+def test_tare_on_open_only_without_load_and_offsets_survive_a_restart(router: str, tmp_path: Path) -> None:
+    """Issue 16: a restart with the object held must not tare the grasp away."""
+    state = tmp_path / "tactile.json"
+    light = 0.3  # under tare_threshold (0.5 N): tared on open, and stored
+    got, status = _run_service(router, "t5c", state_file=str(state), sim_forces={"index": [0, 0, light]})
+    assert got[-1].fingers["index"] == pytest.approx([0, 0, 0], abs=2 * COUNT)
+    assert status["tare"]["state"] == "tared"
+    stored = json.loads(state.read_text())["offsets"]["index"]
+    assert stored[2] == pytest.approx(-light * 400.9, abs=1)
+
+    held = 2.0  # restarted with an object held: not tared, the stored offsets kept
+    got, status = _run_service(router, "t5c", state_file=str(state), sim_forces={"index": [0, 0, held]})
+    assert got[-1].fingers["index"][2] == pytest.approx(held - light, abs=2 * COUNT)
+    tare = status["tare"]
+    assert tare["state"] == "kept" and "tare_threshold" in tare["reason"]
+    assert json.loads(state.read_text())["offsets"]["index"] == stored
+
+    # no stored offsets and a load on open: nothing is tared, and status says why
+    got, status = _run_service(router, "t5c", state_file=str(tmp_path / "new.json"), sim_forces={"index": [0, 0, held]})
+    assert got[-1].fingers["index"][2] == pytest.approx(held, abs=2 * COUNT)
+    assert status["tare"]["state"] == "untared"
+
+
+def test_a_flipped_sign_is_named_in_status(router: str) -> None:
+    """With sign +1 a press reads as a pull into the dome; status names the setting to fix."""
+    got, status = _run_service(
+        router, "t5d", until=lambda st: bool(st["sign_check"]), state_file="", zero_on_open=False,
+        sign={"default": 1.0}, sim_forces={"middle": [0, 0, 1.5]},
+    )  # fmt: skip
+    assert got[-1].fingers["middle"][2] == pytest.approx(-1.5, abs=2 * COUNT)
+    flagged = status["sign_check"]
+    assert set(flagged) == {"middle"} and "sign.middle" in flagged["middle"]
+    assert status["state"] == "degraded" and "sign.middle" in status["detail"]
+
+
+def test_an_error_in_the_publish_loop_is_counted_and_the_service_goes_on(
+    router: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Issue 15: nothing a library raises ends the service (here: Zenoh failing one put)."""
+    from common.service import Service
+
+    real = Service.publish
+    failures = {"left": 3}
+
+    def flaky(self: Service, pub: zenoh.Publisher, msg: Any) -> None:
+        if failures["left"] > 0:
+            failures["left"] -= 1
+            raise zenoh.ZError("injected: put failed")
+        real(self, pub, msg)
+
+    monkeypatch.setattr(Service, "publish", flaky)
+    got, status = _run_service(
+        router, "t5e", until=lambda st: st["state"] == "running", state_file="", sim_forces={"ring": [0, 0, 1.0]}
+    )
+    assert got and failures["left"] == 0
+    assert status["counters"]["dropped"]["loop_error"] == 3

@@ -88,7 +88,7 @@ def test_simulator_close_removes_its_port() -> None:
 
 def test_driver_sends_config_and_converts_counts_per_axis(sim: OptoForceSimulator) -> None:
     sim.scale = [100.0, 200.0, 400.0]
-    sim.set_forces({"index": [1.0, -2.0, 3.0], "thumb": [0.0, 0.0, 10.0]})
+    sim.set_forces({"index": [-1.0, 2.0, -3.0], "thumb": [0.0, 0.0, -10.0]})  # on the sensor
     with driver_for(sim.url, scales={"index": [100, 200, 400]}, filter=50) as driver:
         assert sim.configs[-1] == p.Config(1000, 50, False)
         sample = sample_where(driver, lambda s: s.forces["index"][2] != 0)
@@ -101,16 +101,16 @@ def test_driver_sends_config_and_converts_counts_per_axis(sim: OptoForceSimulato
 
 def test_zero_tares_and_keeps_speed_and_filter(sim: OptoForceSimulator) -> None:
     sim.offset = [25] * 12
-    sim.set_forces({"ring": [0.5, 0.0, 5.0]})
+    sim.set_forces({"ring": [-0.5, 0.0, -5.0]})
     with driver_for(sim.url, speed=333, filter=5) as driver:
         loaded = fresh(driver)
-        assert loaded.forces["ring"][2] == pytest.approx(5.0 + 25 * COUNT, abs=COUNT)
+        assert loaded.forces["ring"][2] == pytest.approx(5.0 - 25 * COUNT, abs=COUNT)
         driver.zero()
         assert sim.config == p.Config(333, 5, True)
         assert fresh(driver).forces["ring"] == pytest.approx((0, 0, 0), abs=COUNT)
         driver.unzero()
         assert sim.config == p.Config(333, 5, False)
-        assert fresh(driver).forces["ring"][2] == pytest.approx(5.0 + 25 * COUNT, abs=COUNT)
+        assert fresh(driver).forces["ring"][2] == pytest.approx(5.0 - 25 * COUNT, abs=COUNT)
 
 
 def test_disconnect_reports_loss_and_resumes(sim: OptoForceSimulator) -> None:
@@ -121,7 +121,7 @@ def test_disconnect_reports_loss_and_resumes(sim: OptoForceSimulator) -> None:
         wait_for(lambda: (0, "lost") in states, timeout=3)
         assert not driver.connected(0)
         assert driver.wait_connected(5)
-        sim.set_forces({"middle": [0, 0, 2]})
+        sim.set_forces({"middle": [0, 0, -2]})
         resumed = sample_where(driver, lambda s: s.forces["middle"][2] > 1)
         assert resumed.forces["middle"][2] == pytest.approx(2.0, abs=COUNT)
         status = driver.status()[0]
@@ -202,8 +202,8 @@ def test_single_channel_daqs_map_to_fingers() -> None:
         OptoForceSimulator(1, fingers=["thumb"], speed=1000, serial="A1") as thumb,
         OptoForceSimulator(1, fingers=["middle"], speed=1000, serial="B2") as middle,
     ):
-        thumb.set_forces({"thumb": [0, 0, 1.0]})
-        middle.set_forces({"middle": [0, 0, 2.0]})
+        thumb.set_forces({"thumb": [0, 0, -1.0]})
+        middle.set_forces({"middle": [0, 0, -2.0]})
         ports = [PortSpec(thumb.url, {1: "thumb"}), PortSpec(middle.url, {1: "middle"})]
         with driver_for(*ports, scales={"B2": [200, 200, 200]}) as driver:
             a = sample_where(driver, lambda s: s.port == 0 and "thumb" in s.forces)
@@ -242,7 +242,7 @@ def test_port_appearing_late_is_picked_up() -> None:
 def test_driver_against_simulator_process() -> None:
     with Proc(
         "-m", "services.tactile.simulator", "--channels", "4", "--speed", "1000",
-        "--force", "index=0,0,1.5",
+        "--force", "index=0,0,-1.5",
     ) as proc:  # fmt: skip
         url = proc.readline(timeout=15)
         assert os.path.exists(url)
@@ -259,7 +259,7 @@ def test_simulator_on_a_given_pty_master_fd() -> None:
     from services.tactile.simulator import SimulatorError
 
     with Pty() as pty, OptoForceSimulator(4, speed=1000, fd=pty.master) as sim:
-        sim.set_forces({3: [0, 0, 1.0]})  # by channel number
+        sim.set_forces({3: [0, 0, -1.0]})  # by channel number
         with driver_for(pty.path) as driver:
             sample = sample_where(driver, lambda s: s.forces["thumb"][2] > 0.5)
             assert sample.forces["thumb"][2] == pytest.approx(1.0, abs=COUNT)
@@ -267,3 +267,52 @@ def test_simulator_on_a_given_pty_master_fd() -> None:
             sim.disconnect()
         with pytest.raises(ValueError, match="pinky"):
             sim.set_forces({"pinky": [0, 0, 1]})
+
+
+# ---------------------------------------------------------------- the force convention
+
+
+def test_a_press_reads_negative_counts_and_publishes_positive_z() -> None:
+    """The simulator speaks the real DAQ's convention (a press is Fz < 0 in counts); the driver's
+    default sign turns it into the force the fingertip applies (+z), and sign +1 would not."""
+    with OptoForceSimulator(4, speed=1000) as sim:
+        sim.set_forces({"index": [0.0, 0.0, -2.0]})
+        with driver_for(sim.url) as driver:
+            sample = sample_where(driver, lambda s: s.forces["index"][2] != 0)
+            assert sample.raw["index"][2] == round(-2.0 * 400.9) and sample.counts[2] < 0
+            assert sample.forces["index"] == pytest.approx((0.0, 0.0, 2.0), abs=COUNT)
+        with driver_for(sim.url, signs={"index": 1}) as flipped:
+            sample = sample_where(flipped, lambda s: s.forces["index"][2] != 0)
+            assert sample.forces["index"] == pytest.approx((0.0, 0.0, -2.0), abs=COUNT)
+
+
+def test_axis_map_offsets_and_bad_settings() -> None:
+    turn = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]  # sensor turned 90 deg about z
+    with OptoForceSimulator(4, speed=1000) as sim:
+        sim.set_forces({"thumb": [-1.0, 0.0, -3.0]})
+        with driver_for(sim.url, axes={"thumb": turn}, offsets={"thumb": [0, 0, -401]}) as driver:
+            sample = sample_where(driver, lambda s: s.forces["thumb"][2] != 0)
+            # counts (-401, 0, -1203) - offsets (0, 0, -401) = (-401, 0, -802) -> -turn @ (-1, 0, -2)
+            assert sample.forces["thumb"] == pytest.approx((0.0, 1.0, 2.0), abs=2 * COUNT)
+            driver.set_offsets({})
+            assert fresh(driver).forces["thumb"] == pytest.approx((0.0, 1.0, 3.0), abs=2 * COUNT)
+    for bad in ({"signs": {"index": 0.5}}, {"axes": {"index": [[1, 1, 0], [0, 1, 0], [0, 0, 1]]}}):
+        with pytest.raises(ValueError, match="index"):
+            driver_for("loop://", **bad)
+    with pytest.raises(ValueError, match=r"offsets\.ring"):
+        driver_for("loop://", offsets={"ring": [0, float("nan"), 0]})
+
+
+def test_a_hook_that_raises_does_not_end_the_reader() -> None:
+    def boom(*_: object) -> None:
+        raise RuntimeError("consumer bug")
+
+    with OptoForceSimulator(4, speed=1000) as sim, driver_for(sim.url, on_state=boom, on_drop=boom) as driver:
+        sim.inject_garbage(b"\x00\x01\x02")  # a drop, through the raising hook
+        sample_where(driver, lambda s: True)
+        sim.disconnect(0.2)  # a state change, through the raising hook
+        time.sleep(0.3)
+        assert driver.wait_connected(5)
+        sim.set_forces({"ring": [0, 0, -1.0]})
+        assert sample_where(driver, lambda s: s.forces["ring"][2] > 0.5).port == 0
+        assert driver.drops["resync"] >= 1

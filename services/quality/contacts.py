@@ -1,8 +1,9 @@
 """Contact points and forces in the object frame, from joints, fingertip forces and the object pose.
 
-Conventions (docs/quality.md): each OptoForce reading is the force the fingertip applies to the
-object, in that sensor's frame (+z out of the dome, compression positive). The contact lies on the
-dome sphere where the force direction leaves it: p = c + r * f / |f|. The object frame is the frame
+Conventions (docs/quality.md, docs/hardware.md): each ``tactile/forces`` reading is the force the
+fingertip applies to the object, in that sensor's frame (+z out of the dome, compression positive;
+the tactile driver turns the DAQ's force-on-the-sensor around with its ``sign``). The contact lies
+on the dome sphere where the force direction leaves it: p = c + r * f / |f|. The object frame is the frame
 of the tracker receiver fixed to the object; the palm sits at a static, configured pose in the
 tracker frame (or is tracked by a second receiver).
 """
@@ -116,7 +117,7 @@ class ContactModel:
 
     hand: HandModel = field(default_factory=HandModel.right)
     mounts: Mapping[str, SensorMount] = field(default_factory=default_mounts)
-    dome_radius: float = 0.012
+    dome_radius: float = 0.010  # OptoForce OMD-20 dome (docs/hardware.md); the stock Allegro tip is 0.012
     threshold: float = 0.2
     max_angle: float = np.deg2rad(75.0)
     palm_in_tracker: np.ndarray = field(default_factory=lambda: np.eye(4))
@@ -200,3 +201,31 @@ def contacts(
     points = frames[:, :3, 3] + model.dome_radius * turned[:, 1]
     found = [Contact(FINGERS[i], points[k], turned[k, 0], angle) for k, (i, _, angle, _) in enumerate(used)]
     return found, states
+
+
+def refusals(model: ContactModel, forces: Mapping[str, Sequence[float]], states: Mapping[str, str]) -> dict[str, str]:
+    """Why each finger classed ``outside_valid_region`` was refused, in one sentence.
+
+    A force within ``max_angle`` of -z is a press read with the wrong sign (a dome pushes, it
+    cannot pull): the sentence names the tactile ``sign`` setting to check.
+    """
+    out: dict[str, str] = {}
+    limit = math.degrees(model.max_angle)
+    for finger, state in states.items():
+        value = forces.get(finger)
+        if state != "outside_valid_region" or value is None:
+            continue
+        x, y, z = (float(c) for c in value)
+        size = math.sqrt(x * x + y * y + z * z)
+        angle = math.degrees(math.acos(max(-1.0, min(1.0, z / size)))) if size > 0 else 0.0
+        if angle >= 180.0 - limit:
+            out[finger] = (
+                f"{angle:.0f} deg from the sensor's +z: the force points into the dome, a press read with"
+                f" the wrong sign; check the tactile sign (sign.{finger} in config/tactile.yaml; the DAQ"
+                " reports compression as Fz < 0, so the default is -1)"
+            )
+        else:
+            out[finger] = (
+                f"{angle:.0f} deg from the sensor's +z, over max_angle_deg {limit:.0f}: the dome reading is not trusted"
+            )
+    return out

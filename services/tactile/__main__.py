@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from typing import Any
 
-import yaml
-
 from common.service import add_common_args, common_config, parse_or_exit, run
+from common.settings import file_path, load_yaml
 from services.tactile.service import TactileConfig, check_config
 from services.tactile.service import main as service_main
 
@@ -30,16 +28,20 @@ def _vector(text: str, flag: str) -> tuple[str, list[float]]:
     return name, vec
 
 
-def load_file(path: str) -> dict[str, Any]:
-    """The tactile section of a YAML file (the whole file if it has no ``tactile`` key)."""
+def _sign(text: str) -> tuple[str, float]:
+    """``NAME=-1`` (or a bare -1 / +1 for the default) -> (name, sign)."""
+    name, sep, value = text.partition("=")
+    if not sep:
+        name, value = "default", text
     try:
-        with open(path, encoding="utf-8") as f:
-            data = yaml.safe_load(f) or {}
-    except (OSError, yaml.YAMLError) as exc:
-        raise ValueError(f"--config: cannot read {path!r} ({exc.__class__.__name__})") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"--config: {path!r} is not a mapping")
-    section = data.get("tactile", data)
+        return name, float(value)
+    except ValueError:
+        raise ValueError(f"--sign: {text!r} is not NAME=+1 or NAME=-1") from None
+
+
+def load_file(path: str, source: str = "--config") -> dict[str, Any]:
+    """The tactile section of a YAML file (the whole file if it has no ``tactile`` key)."""
+    section = load_yaml(path, source, section="tactile")
     known = set(TactileConfig.__dataclass_fields__) - {"zenoh", "stop"}
     unknown = sorted(set(section) - known)
     if unknown:
@@ -49,9 +51,9 @@ def load_file(path: str) -> dict[str, Any]:
 
 def build(args: argparse.Namespace) -> TactileConfig:
     fields: dict[str, Any] = {}
-    config_path = args.config or os.environ.get("GRASPQ_TACTILE_CONFIG")
+    config_path, source = file_path(args.config, "GRASPQ_TACTILE_CONFIG")
     if config_path:
-        fields.update(load_file(config_path))
+        fields.update(load_file(config_path, source))
     for name in ("channels", "speed", "filter"):
         value = getattr(args, name)
         if value is not None:
@@ -60,6 +62,12 @@ def build(args: argparse.Namespace) -> TactileConfig:
         fields["ports"] = list(args.port)
     if args.scale:
         fields["scale"] = dict(_vector(s, "--scale") for s in args.scale)
+    if args.sign:
+        fields["sign"] = dict(_sign(s) for s in args.sign)
+    if args.tare_threshold is not None:
+        fields["tare_threshold"] = args.tare_threshold
+    if args.state_file is not None:
+        fields["state_file"] = args.state_file
     if args.sim:
         fields["sim"] = True
     if args.sim_force:
@@ -86,7 +94,12 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--speed", type=int, help="sample rate in Hz: 1000 (default), 333, 100, 30, 10")
     ap.add_argument("--filter", type=float, help="DAQ low-pass in Hz: 0, 500, 150, 50, 15, 5, 1.5")
     ap.add_argument("--scale", action="append", metavar="KEY=SX,SY,SZ", help="counts/N per finger or serial")
+    ap.add_argument(
+        "--sign", action="append", metavar="KEY=+1|-1", help="DAQ force -> published force, per finger or serial (-1)"
+    )
     ap.add_argument("--no-zero", action="store_true", help="do not tare when a port opens")
+    ap.add_argument("--tare-threshold", type=float, help="N: never tare on open above this load (0.5)")
+    ap.add_argument("--state-file", help="JSON file keeping the tare offsets ('' for none)")
     ap.add_argument("--config", help="YAML file (config/tactile.yaml); flags override it")
     ap.add_argument("--sim", action="store_true", help="run an in-process simulated DAQ on a pty")
     ap.add_argument("--sim-force", action="append", metavar="FINGER=FX,FY,FZ", help="sim load (N)")

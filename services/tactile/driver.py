@@ -2,6 +2,11 @@
 
 Ports are opened with ``serial.serial_for_url`` (device path, pty, ``socket://``), configured
 on open (ack checked), re-opened with backoff after an unplug.
+
+The DAQ reports the force acting *on* the sensor (compression reads Fz < 0, docs/hardware.md);
+samples carry the force the fingertip applies to what it touches, in the sensor frame
+(compression +z), converted per sensor by ``axes @ ((counts - offset) / scale)`` where ``axes`` is
+``sign`` times an optional 3x3 axis map, both from the configuration (default sign -1).
 """
 
 from __future__ import annotations
@@ -9,6 +14,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -27,6 +33,15 @@ PLACEHOLDER_SCALE = (400.9, 400.9, 400.9)  # OMD-20-SE-40N "40 N @ 16037 counts"
 BAUDRATE = 1_000_000
 READ_TIMEOUT = 0.05  # s; bounds how long a reader waits for bytes (and notices a stop)
 SATURATED = 32767
+#: DAQ force -> published force: the reaction (Newton's third law), so every axis is negated.
+#: Sources (docs/hardware.md): ARQ-CRISP/optoforce_publisher ``invert`` (default false; "If true,
+#: the force vectors will point outwards in RViz visualization"), the OMD-45 capture in
+#: alknemeyer/optoforce tests/test-data.bin (loads down to Fz = -3,316 counts, about -1,100 N),
+#: Stanford SAI2's driver (``if(optoPackage.Fz < 0) // compression``).
+DAQ_SIGN = -1.0
+ORTHONORMAL_TOL = 1e-3
+
+Matrix3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
 
 DropHook = Callable[[str, str], None]  # (reason, detail), once per dropped frame or burst
 StateHook = Callable[[int, str, str], None]  # (port index, state, detail)
@@ -69,6 +84,7 @@ class Sample:
     counts: tuple[int, ...]
     status: int
     lost: int = 0  # frames missing just before this one (counter gap)
+    raw: dict[str, tuple[int, int, int]] = field(default_factory=dict)  # finger -> counts, untared
 
 
 class _PortReader:
@@ -147,7 +163,7 @@ class _PortReader:
                 self._ser = serial.serial_for_url(
                     self.spec.url, baudrate=BAUDRATE, timeout=READ_TIMEOUT, write_timeout=1.0
                 )
-            except (serial.SerialException, OSError, ValueError) as exc:
+            except Exception as exc:  # SerialException, OSError, termios.error, ...: all mean "not yet"
                 self._set_state("waiting", f"cannot open {self.spec.url}: {exc}")
                 drv._stop.wait(delay)
                 delay = min(delay * 2, drv.backoff[1])
@@ -269,24 +285,28 @@ class _PortReader:
         forces: dict[str, tuple[float, float, float]] = {}
         overload: dict[str, bool] = {}
         errors: dict[str, str] = {}
+        raw: dict[str, tuple[int, int, int]] = {}
         for channel, finger in self.spec.channels.items():
             k = channel - 1
             if k >= frame.channels:
                 continue
             counts = frame.channel(k)[:3]
-            scale = self.driver.scale_for(finger, self.serial_number)
-            forces[finger] = (counts[0] / scale[0], counts[1] / scale[1], counts[2] / scale[2])
+            raw[finger] = (counts[0], counts[1], counts[2])
+            forces[finger] = self.driver.convert(finger, self.serial_number, counts)
             overload[finger] = bool((k in flagged and flags.get("overload")) or max(map(abs, counts)) >= SATURATED)
             errors[finger] = error if k in flagged else ""
         return Sample(stamp, self.index, frame.counter, forces, overload, errors,
-                      frame.counts, frame.status, lost)  # fmt: skip
+                      frame.counts, frame.status, lost, raw)  # fmt: skip
 
 
 class OptoForceDriver:
     """All configured DAQs; a context manager yielding :class:`Sample` objects via :meth:`read`.
 
     ``scales`` maps a finger name or a sensor serial to counts per newton (Fx, Fy, Fz); fingers
-    without an entry use the 400.9 placeholder (logged once). ``open_timeout``: on enter, wait
+    without an entry use the 400.9 placeholder (logged once). ``signs`` (+1 or -1) and ``axes``
+    (3x3 orthonormal, DAQ axes -> published axes) are keyed the same way, with ``"default"`` for
+    the rest; the default sign is :data:`DAQ_SIGN`. ``offsets`` (counts, per finger) is the host
+    tare, subtracted before scaling (see :meth:`set_offsets`). ``open_timeout``: on enter, wait
     that long for every port to be up and raise :class:`AckTimeout` if one is not (None: do not
     wait; readers keep retrying in the background either way).
     """
@@ -299,6 +319,9 @@ class OptoForceDriver:
         filter: float = 15,
         zero_on_open: bool = True,
         scales: Mapping[str, Sequence[float]] | None = None,
+        signs: Mapping[str, float] | None = None,
+        axes: Mapping[str, Sequence[Sequence[float]]] | None = None,
+        offsets: Mapping[str, Sequence[float]] | None = None,
         open_timeout: float | None = 5.0,
         ack_timeout: float = 0.3,
         ack_retries: int = 3,
@@ -318,6 +341,11 @@ class OptoForceDriver:
         self.filter = filter
         self.zero_on_open = zero_on_open
         self.scales = {k: _scale(k, v) for k, v in (scales or {}).items()}
+        self.signs = {k: check_sign(k, v) for k, v in (signs or {}).items()}
+        self.axes = {k: check_axes(k, v) for k, v in (axes or {}).items()}
+        self._offsets: dict[str, tuple[float, float, float]] = {}
+        self.set_offsets(offsets or {})
+        self._maps: dict[tuple[str, str], tuple[Matrix3, tuple[float, float, float]]] = {}
         self.open_timeout = open_timeout
         self.ack_timeout = ack_timeout
         self.ack_retries = ack_retries
@@ -453,6 +481,46 @@ class OptoForceDriver:
             self._placeholder_warned.add(finger)
         return scale
 
+    def frame_for(self, finger: str, serial_number: str = "") -> Matrix3:
+        """DAQ axes -> published axes for ``finger``: sign times the axis map (finger, serial, default)."""
+        sign = self.signs.get(finger) or self.signs.get(serial_number) or self.signs.get("default", DAQ_SIGN)
+        axes = self.axes.get(finger) or self.axes.get(serial_number) or self.axes.get("default")
+        if axes is None:
+            axes = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+        r0, r1, r2 = ((sign * a, sign * b, sign * c) for a, b, c in axes)
+        return (r0, r1, r2)
+
+    def convert(self, finger: str, serial_number: str, counts: Sequence[int]) -> tuple[float, float, float]:
+        """Counts of one sensor -> the force the fingertip applies (N, sensor frame, press = +z)."""
+        key = (finger, serial_number)
+        cached = self._maps.get(key)
+        if cached is None:
+            cached = (self.frame_for(finger, serial_number), self.scale_for(finger, serial_number))
+            self._maps[key] = cached
+        (r0, r1, r2), scale = cached
+        off = self._offsets.get(finger, (0.0, 0.0, 0.0))
+        x, y, z = ((counts[i] - off[i]) / scale[i] for i in range(3))
+        return (
+            r0[0] * x + r0[1] * y + r0[2] * z,
+            r1[0] * x + r1[1] * y + r1[2] * z,
+            r2[0] * x + r2[1] * y + r2[2] * z,
+        )
+
+    @property
+    def offsets(self) -> dict[str, tuple[float, float, float]]:
+        """The host tare: counts subtracted per finger before scaling."""
+        return dict(self._offsets)
+
+    def set_offsets(self, offsets: Mapping[str, Sequence[float]]) -> None:
+        """Replace the host tare (finger -> three counts); fingers not named get none."""
+        checked: dict[str, tuple[float, float, float]] = {}
+        for finger, value in offsets.items():
+            vals = [float(v) for v in value]
+            if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
+                raise ValueError(f"offsets.{finger}: expected three finite counts")
+            checked[finger] = (vals[0], vals[1], vals[2])
+        self._offsets = checked  # one assignment: readers see the old or the new map, never half
+
     # ---------------------------------------------------------------- internals
 
     def _put(self, sample: Sample) -> None:
@@ -467,7 +535,10 @@ class OptoForceDriver:
         with self._drop_lock:
             self.drops[reason] += 1
         if self._on_drop is not None:
-            self._on_drop(reason, detail)
+            try:
+                self._on_drop(reason, detail)
+            except Exception:  # a consumer's hook must not end a reader thread
+                log.exception("drop hook failed")
             return
         now = time.monotonic()
         if now - self._last_log.get(reason, -1e9) >= 1.0:  # once a second per reason
@@ -478,7 +549,32 @@ class OptoForceDriver:
         level = logging.WARNING if state in ("lost", "waiting") else logging.INFO
         log.log(level, "port %d %s%s", index, state, f": {detail}" if detail else "")
         if self._on_state_hook is not None:
-            self._on_state_hook(index, state, detail)
+            try:
+                self._on_state_hook(index, state, detail)
+            except Exception:  # a consumer's hook must not end a reader thread
+                log.exception("state hook failed")
+
+
+def check_sign(key: str, value: float) -> float:
+    if isinstance(value, bool) or value not in (1, -1):
+        raise ValueError(f"sign {key!r}: expected +1 or -1, got {value!r}")
+    return float(value)
+
+
+def check_axes(key: str, value: Sequence[Sequence[float]]) -> Matrix3:
+    try:
+        rows = [[float(v) for v in row] for row in value]
+    except (TypeError, ValueError):
+        raise ValueError(f"axes {key!r}: expected a 3x3 matrix of numbers") from None
+    if len(rows) != 3 or any(len(r) != 3 for r in rows):
+        raise ValueError(f"axes {key!r}: expected a 3x3 matrix of numbers")
+    for i in range(3):
+        for j in range(3):
+            dot = sum(rows[i][k] * rows[j][k] for k in range(3))
+            if abs(dot - (1.0 if i == j else 0.0)) > ORTHONORMAL_TOL:
+                raise ValueError(f"axes {key!r}: rows must be orthonormal (a rotation, or one with a mirror)")
+    r0, r1, r2 = ((r[0], r[1], r[2]) for r in rows)
+    return (r0, r1, r2)
 
 
 def _scale(key: str, value: Sequence[float] | float) -> tuple[float, float, float]:

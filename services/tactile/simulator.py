@@ -46,7 +46,10 @@ class OptoForceSimulator:
     :meth:`disconnect`), ``transport="socket"`` (``url`` is ``socket://127.0.0.1:<port>``) or
     ``fd=<pty master fd>`` (not owned; no disconnect). All public methods are thread-safe.
 
-    Forces are newtons in the sensor frame; counts = round(force * scale) + offset - tare.
+    Forces are what a real DAQ measures: the force acting *on* each sensor, newtons in the sensor
+    frame, so pressing on a dome is Fz < 0 (docs/hardware.md gives the sources); counts =
+    round(force * scale) + offset - tare. The driver's sign turns them into the force the
+    fingertip applies.
     The counter advances by ``counter_step`` per frame (default: the speed code, i.e. the
     sample period in ms, which fits both public captures; not confirmed).
     """
@@ -149,7 +152,8 @@ class OptoForceSimulator:
             return self._counter
 
     def set_forces(self, forces: ForceMap) -> None:
-        """Set the load per finger name (or 0-based channel): ``{"index": [fx, fy, fz]}`` in N.
+        """Set the load per finger name (or 0-based channel): ``{"index": [fx, fy, fz]}`` in N, the
+        force acting on the sensor (a press is ``[0, 0, -f]``, as the real DAQ reports it).
 
         Fingers not named keep their current load; unknown names raise ValueError.
         """
@@ -512,7 +516,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--speed", type=int, default=1000, choices=sorted(p.SPEED_CODES))
     parser.add_argument("--socket", action="store_true", help="serve socket:// instead of a pty")
     parser.add_argument("--noise", type=float, default=0.0, help="force noise std (N)")
-    parser.add_argument("--force", action="append", default=[], metavar="FINGER=FX,FY,FZ", help="constant load (N)")
+    parser.add_argument(
+        "--force",
+        action="append",
+        default=[],
+        metavar="FINGER=FX,FY,FZ",
+        help="constant load on the sensor (N; a press is FZ < 0, as a real DAQ reports it)",
+    )
     args = parser.parse_args(argv)
     forces: dict[str, list[float]] = {}
     try:

@@ -1,0 +1,492 @@
+"""``graspq calibrate STEP``: first day on real hardware, one command per check (docs/hardware.md).
+
+Steps: ``sign`` (press each dome straight on: is compression +z?), ``tare`` (no load: zero and
+noise), ``mounts`` (touch the tracked probe from several sides with each fingertip: contact error
+per finger, then the fitted mounts), ``tracker`` (boresight and the palm-to-tracker transform),
+``all`` (the four in that order). Each step prints what it measured and writes the resulting
+configuration to ``--out``; nothing is changed on the rig but the tare.
+
+On a real rig a person holds the probe when asked; with ``--sim`` (a simulated rig from
+``graspq world`` or ``graspq up --keep-running``) the probe is placed through ``sim/scene``.
+Exit codes: 0 every check passed, 2 bad input, 3 a check failed (the output says the fix),
+4 the rig did not answer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from scipy.spatial.transform import Rotation
+
+from common.kinematics import SensorMount
+from common.messages import FINGERS
+from common.session import add_zenoh_args, zenoh_options
+from common.settings import rig_name
+from services.calibrate import fit
+from services.calibrate.link import RigError, RigLink
+from services.quality.contacts import ContactModel
+
+ROOT = Path(__file__).resolve().parents[2]
+EXIT_OK, EXIT_USAGE, EXIT_FAILED, EXIT_RIG = 0, 2, 3, 4
+STEPS = ("sign", "tare", "mounts", "tracker", "all")
+#: probe approach directions in the (assumed) sensor frame: straight on, then 40 deg off to each side
+TILT = math.radians(40.0)
+DIRECTIONS = [(0.0, 0.0, 1.0)] + [
+    (math.sin(TILT) * c, math.sin(TILT) * s, math.cos(TILT)) for c, s in ((1, 0), (-1, 0), (0, 1), (0, -1))
+]
+SETTLE = 0.4  # s a press is held before it is measured (the DAQ's 15 Hz filter, the friction relaxing)
+MEASURE = 0.25  # s of forces averaged per press
+TARE_RESIDUAL = 0.05  # N: after a tare with no load, a finger reading more than this fails
+BORESIGHT_TOL = 1.0  # deg
+MOUNT_RMS_TOL = 0.001  # m: touches of one finger that disagree by more than this fail the fit
+MANUAL_TIMEOUT = 60.0  # s a person has for each press
+TOUCH = 0.1  # N: the simulated probe touches (five times the sensor noise)
+SIM_ATTEMPTS = 3  # tries per simulated press
+APPROACH = 0.008  # m: the simulated probe starts this far outside the dome the config expects
+PRESS_STEP = 0.0003  # m the simulated probe moves in per step once it touches ...
+PRESS_SETTLE = 0.2  # s ... and the time each step is given
+STEADY = 0.003  # rad: joints that moved less than this in 0.25 s have settled
+FRESH = 0.5  # s: joints older than this are not the hand's current posture
+STEADY_TIMEOUT = 10.0  # s a press may take to come to rest
+HELD = 0.15  # rad: a finger that moved more than this during a press was let go (servo off)
+
+
+@dataclass
+class Setup:
+    link: RigLink
+    contact: ContactModel
+    quality: dict[str, Any]  # the quality config file as read, updated by the steps
+    out: Path
+    sim: bool
+    probe_radius: float
+    press: float
+    fingers: list[str]
+    report: dict[str, Any] = field(default_factory=dict)
+    touches: list[fit.Touch] = field(default_factory=list)
+
+    @property
+    def reach(self) -> float:
+        return self.contact.dome_radius + self.probe_radius
+
+    def mounts(self) -> dict[str, SensorMount]:
+        return dict(self.contact.mounts)
+
+
+# ---------------------------------------------------------------- pressing
+
+
+def _hold_open(setup: Setup) -> None:
+    setup.link.hand("open")
+    setup.link.wait(1.5)
+
+
+def press(setup: Setup, finger: str, direction: tuple[float, float, float], what: str) -> fit.Touch | None:
+    """One steady press of ``finger``'s dome on the probe from ``direction`` (sensor frame, as the
+    configured mount has it); None when no press came."""
+    return _press_sim(setup, finger, direction) if setup.sim else _press_by_hand(setup, finger, what)
+
+
+def _press_sim(setup: Setup, finger: str, direction: tuple[float, float, float]) -> fit.Touch | None:
+    """The probe walked onto the dome by ``sim/scene``; tried again when the hand lets go meanwhile
+    (a simulated hand on a busy host can fault and turn its servo off)."""
+    for _attempt in range(SIM_ATTEMPTS):
+        q = _steady_hand(setup)
+        if q is None:
+            continue
+        touch = _walk_probe(setup, finger, direction, q)
+        moved = float(np.max(np.abs(setup.link.current_joints() - q)))
+        if touch is not None and moved < HELD and _servo_on(setup):
+            return touch
+        setup.link.place_probe(None)
+        time.sleep(0.3)
+    return None
+
+
+def _servo_on(setup: Setup) -> bool:
+    control = setup.link.status("hand").get("control", {})
+    return bool(control.get("servo", True)) if isinstance(control, dict) else True
+
+
+def _steady_hand(setup: Setup) -> np.ndarray | None:
+    """Servo on, the open pose, and joints that have stopped moving (None after 10 s)."""
+    setup.link.hand("open")
+    deadline = time.monotonic() + 10.0
+    last = setup.link.current_joints()
+    while time.monotonic() < deadline:
+        setup.link.wait(0.25)
+        q = setup.link.current_joints()
+        if float(np.max(np.abs(q - last))) < STEADY and setup.link.joints_age() < FRESH and _servo_on(setup):
+            return q
+        last = q
+    return None
+
+
+def _walk_probe(setup: Setup, finger: str, direction: tuple[float, float, float], q: np.ndarray) -> fit.Touch | None:
+    """Bring the ball in along ``direction`` towards the dome centre the config expects: quickly
+    until it touches, then in small steps, each given time to settle (the finger's position loop
+    yields to the press), until the press holds above ``press``."""
+    link, i = setup.link, FINGERS.index(finger)
+    sensor = setup.contact.hand.sensor_frames(q, setup.mounts())[i]
+    along = sensor[:3, :3] @ np.asarray(direction)
+    distance = setup.reach + APPROACH
+    stop = setup.probe_radius + 0.0005  # never past the dome centre
+    while distance > stop:  # approach
+        link.place_probe(sensor[:3, 3] + distance * along)
+        time.sleep(0.05)
+        f = link.newest_force(finger)
+        if f is not None and float(np.linalg.norm(f)) > TOUCH:
+            break
+        distance -= 0.0004
+    while distance > stop:  # press
+        link.wait(PRESS_SETTLE)
+        held = float(np.linalg.norm(link.mean_forces(0.05).get(finger, 0.0)))
+        if held > setup.press:
+            return _measure(setup, finger, lambda: link.place_probe(None))
+        distance -= PRESS_STEP if held < setup.press / 3 else PRESS_STEP / 3
+        link.place_probe(sensor[:3, 3] + distance * along)
+    link.place_probe(None)
+    return None
+
+
+def _press_by_hand(setup: Setup, finger: str, what: str) -> fit.Touch | None:
+    link = setup.link
+    print(f"  press the probe on the {finger} dome {what}, hold it still ...", flush=True)
+    deadline = time.monotonic() + MANUAL_TIMEOUT
+    while time.monotonic() < deadline:
+        f = link.newest_force(finger)
+        if f is not None and float(np.linalg.norm(f)) > setup.press:
+            break
+        time.sleep(0.05)
+    else:
+        return None
+
+    def release() -> None:
+        print("  release", flush=True)
+        while (f := link.newest_force(finger)) is not None and float(np.linalg.norm(f)) > setup.press:
+            time.sleep(0.05)
+
+    return _measure(setup, finger, release)
+
+
+def _measure(setup: Setup, finger: str, release: Any) -> fit.Touch | None:
+    """The press once the hand holds still: mean force over ``MEASURE`` s with the joints and the
+    probe pose of that window (a finger still yielding would pair a force with the wrong pose)."""
+    link, i = setup.link, FINGERS.index(finger)
+    deadline = time.monotonic() + STEADY_TIMEOUT
+    found: tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]] | None = None
+    while found is None and time.monotonic() < deadline:
+        link.wait(SETTLE)
+        before = link.current_joints()
+        forces = link.mean_forces(MEASURE)
+        after = link.current_joints()
+        if float(np.max(np.abs(after - before))) < STEADY and finger in forces and link.joints_age() < FRESH:
+            found = ((before + after) / 2.0, link.current_pose()[0], forces)
+    release()
+    time.sleep(0.15)
+    if found is None:
+        print(f"  {finger}: skipped, the hand did not hold still", flush=True)
+        return None
+    q, position, forces = found
+    if float(np.linalg.norm(forces[finger])) < setup.press / 2:
+        return None
+    others = [f for f, v in forces.items() if f != finger and float(np.linalg.norm(v)) > setup.press]
+    if others:
+        print(f"  {finger}: skipped, {', '.join(others)} pressed as well", flush=True)
+        return None
+    distal = setup.contact.hand.distal_frames(q)[i]
+    return fit.Touch(finger, distal, position, forces[finger])
+
+
+# ---------------------------------------------------------------- steps
+
+
+def step_sign(setup: Setup) -> bool:
+    """Press each dome straight on: the published force must point along the sensor's +z."""
+    print("== sign: press each dome straight on", flush=True)
+    _hold_open(setup)
+    device = setup.link.status("tactile").get("device", {})
+    signs = {str(k): float(v) for k, v in (device.get("sign") or {"default": -1.0}).items()}
+    fixed: dict[str, float] = {}
+    ok = True
+    results = {}
+    for finger in setup.fingers:
+        touch = press(setup, finger, DIRECTIONS[0], "straight on its tip")
+        current = signs.get(finger, signs.get("default", -1.0))
+        if touch is None:
+            print(f"FAIL {finger}: no press above {setup.press} N: is the sensor on channel {finger}?", flush=True)
+            ok = False
+            continue
+        angle = fit.angle_from_z(touch.force)
+        verdict = fit.sign_verdict(touch.force)
+        results[finger] = {"force": touch.force.tolist(), "angle_deg": angle, "verdict": verdict, "sign": current}
+        f = touch.force
+        line = f"{finger}: a straight press reads [{f[0]:+.2f}, {f[1]:+.2f}, {f[2]:+.2f}] N, {angle:.0f} deg from +z"
+        fixed[finger] = current
+        if verdict == "sign":
+            fixed[finger] = -current
+            ok = False
+            print(
+                f"FAIL {line}: the tactile sign is wrong (a press reads as a pull). Fix: set sign.{finger}:"
+                f" {-current:+.0f} in the tactile config (written to {setup.out / 'tactile.yaml'}), restart"
+                " graspq tactile with it and run graspq calibrate sign again.",
+                flush=True,
+            )
+        elif verdict == "axis":
+            print(f"WARN {line}: over {fit.AXIS_OFF_DEG:.0f} deg: the mount's rotation (or the tactile axes)"
+                  " is off; graspq calibrate mounts measures it", flush=True)  # fmt: skip
+        else:
+            print(f"ok   {line}", flush=True)
+    setup.report["sign"] = results
+    _write(setup.out / "tactile.yaml", {"tactile": {"sign": {k: int(v) for k, v in fixed.items()}}})
+    return ok
+
+
+def step_tare(setup: Setup) -> bool:
+    """No load on any finger: tare, then measure what is left and the noise."""
+    print("== tare: no load on any fingertip", flush=True)
+    if setup.sim:
+        setup.link.place_probe(None)
+    else:
+        print("  take every load off the fingertips (3 s) ...", flush=True)
+        time.sleep(3.0)
+    _hold_open(setup)
+    reply = setup.link.query("tactile", "zero")
+    noise = setup.link.force_noise(0.5)
+    means = setup.link.mean_forces(0.5)
+    ok = True
+    results = {}
+    for finger in setup.fingers:
+        mean, std = means.get(finger), noise.get(finger)
+        if mean is None or std is None:
+            print(f"FAIL {finger}: no forces after the tare", flush=True)
+            ok = False
+            continue
+        size = float(np.linalg.norm(mean))
+        results[finger] = {"residual": mean.tolist(), "noise": std.tolist()}
+        line = f"{finger}: {size:.3f} N left after the tare, noise {np.max(std):.3f} N (std, worst axis)"
+        if size > TARE_RESIDUAL:
+            ok = False
+            print(f"FAIL {line}: over {TARE_RESIDUAL} N: a load was on the sensor, or it drifts", flush=True)
+        else:
+            print(f"ok   {line}", flush=True)
+    tare = setup.link.status("tactile").get("tare", {})
+    results["offsets"] = tare.get("offsets")
+    results["state_file"] = tare.get("state_file")
+    setup.report["tare"] = {"reply": reply, **results}
+    print(f"  offsets kept by the tactile service in {tare.get('state_file')}", flush=True)
+    return ok
+
+
+def step_mounts(setup: Setup) -> bool:
+    """Touch the probe from five sides with each fingertip; contact error with the configured
+    mounts, then the fitted mounts and their error."""
+    print(f"== mounts: touch the probe (a {setup.probe_radius * 1000:.1f} mm ball) from 5 sides", flush=True)
+    _hold_open(setup)
+    mounts = setup.mounts()
+    palm = setup.contact.palm_in_tracker
+    ok = True
+    results = {}
+    fitted: dict[str, SensorMount] = {}
+    names = ("straight on", "from +x", "from -x", "from +y", "from -y")
+    for finger in setup.fingers:
+        touches = [t for d, n in zip(DIRECTIONS, names, strict=True) if (t := press(setup, finger, d, n))]
+        setup.touches += touches
+        if len(touches) < fit.MIN_TOUCHES:
+            print(f"FAIL {finger}: {len(touches)} press(es) of 5: is the probe tracked and in reach?", flush=True)
+            ok = False
+            continue
+        before = fit.contact_errors(touches, mounts[finger], palm, setup.contact.dome_radius, setup.probe_radius)
+        result = fit.fit_mount(touches, mounts[finger], palm, setup.reach)
+        after = fit.contact_errors(touches, result.mount, palm, setup.contact.dome_radius, setup.probe_radius)
+        moved, turned = fit.mount_difference(mounts[finger], result.mount)
+        fitted[finger] = result.mount
+        x, y, z = (v * 1000 for v in result.mount.xyz)
+        r, p, w = result.mount.rpy
+        print(
+            f"{'ok  ' if result.rms <= MOUNT_RMS_TOL else 'FAIL'} {finger}: contact error with the config"
+            f" {np.mean(before) * 1000:.1f} mm (max {np.max(before) * 1000:.1f}); fitted dome centre"
+            f" ({x:.1f}, {y:.1f}, {z:.1f}) mm, rpy ({r:.3f}, {p:.3f}, {w:.3f}) rad, {moved * 1000:.1f} mm and"
+            f" {turned:.1f} deg from the config; error after {np.mean(after) * 1000:.2f} mm, fit rms"
+            f" {result.rms * 1000:.2f} mm over {result.touches} presses",
+            flush=True,
+        )
+        if result.rms > MOUNT_RMS_TOL:
+            ok = False
+            print(f"  the presses disagree by {result.rms * 1000:.1f} mm: hold the probe still, check --probe-radius"
+                  " and palm_in_tracker (graspq calibrate tracker)", flush=True)  # fmt: skip
+        results[finger] = {
+            "before_mm": (before * 1000).tolist(),
+            "after_mm": (after * 1000).tolist(),
+            "xyz": list(result.mount.xyz),
+            "rpy": list(result.mount.rpy),
+            "rms_mm": result.rms * 1000,
+        }
+    setup.report["mounts"] = results
+    if fitted:
+        merged = {**mounts, **fitted}
+        setup.contact.mounts = merged
+        setup.contact._mounted = None  # the model caches its mount matrices
+        contact = setup.quality.setdefault("contact", {})
+        contact["dome_radius"] = setup.contact.dome_radius
+        contact["mounts"] = {
+            f: {"xyz": [round(v, 5) for v in m.xyz], "rpy": [round(v, 4) for v in m.rpy]} for f, m in merged.items()
+        }
+        _write(setup.out / "quality.yaml", setup.quality)
+    return ok
+
+
+def step_tracker(setup: Setup, boresight: bool) -> bool:
+    """The probe receiver held in the transmitter's orientation reads no rotation (boresight), and
+    the palm-to-tracker transform that maps the presses onto the probe positions."""
+    print("== tracker: boresight and the palm-to-tracker transform", flush=True)
+    link = setup.link
+    palm = setup.contact.palm_in_tracker
+    ok = True
+    if setup.sim:
+        aligned = Rotation.from_matrix(palm[:3, :3].T).as_quat(scalar_first=True)
+        link.place_probe(np.array([0.0, 0.0, -0.08]), aligned)  # behind the palm, clear of the fingers
+        time.sleep(0.3)
+    else:
+        print("  hold the probe receiver in its fixture, axes along the transmitter's (3 s) ...", flush=True)
+        time.sleep(3.0)
+    _, quat = link.current_pose()
+    angle = float(np.degrees(Rotation.from_quat(quat, scalar_first=True).magnitude()))
+    line = f"boresight: the probe receiver reads {angle:.2f} deg from the transmitter's axes"
+    if angle > BORESIGHT_TOL and boresight:
+        link.query("tracker", "boresight", parameters="station=1")
+        print(f"fixed {line}: boresight done (tracker/boresight)", flush=True)
+    elif angle > BORESIGHT_TOL:
+        ok = False
+        print(f"FAIL {line}: over {BORESIGHT_TOL} deg; hold it aligned and run with --boresight", flush=True)
+    else:
+        print(f"ok   {line}", flush=True)
+    if setup.sim:
+        link.place_probe(None)
+    setup.report["boresight_deg"] = angle
+    if not setup.touches:
+        _hold_open(setup)
+        for finger in setup.fingers:
+            touch = press(setup, finger, DIRECTIONS[0], "straight on its tip")
+            if touch is not None:
+                setup.touches.append(touch)
+    try:
+        result = fit.fit_palm(setup.touches, setup.mounts(), setup.reach)
+    except ValueError as exc:
+        print(f"FAIL palm_in_tracker: {exc}", flush=True)
+        return False
+    moved = float(np.linalg.norm(result.palm_in_tracker[:3, 3] - palm[:3, 3]))
+    turned = float(np.degrees(Rotation.from_matrix(palm[:3, :3].T @ result.palm_in_tracker[:3, :3]).magnitude()))
+    position = [round(float(v), 5) for v in result.palm_in_tracker[:3, 3]]
+    quat = Rotation.from_matrix(result.palm_in_tracker[:3, :3]).as_quat(scalar_first=True)
+    orientation = [round(float(v), 6) for v in quat]
+    good = result.rms <= MOUNT_RMS_TOL
+    ok = ok and good
+    print(
+        f"{'ok  ' if good else 'FAIL'} palm_in_tracker: position {position} m, orientation {orientation};"
+        f" {moved * 1000:.1f} mm and {turned:.2f} deg from the config; fit rms {result.rms * 1000:.2f} mm"
+        f" over {result.touches} presses",
+        flush=True,
+    )
+    setup.report["palm_in_tracker"] = {"position": position, "orientation": orientation, "rms_mm": result.rms * 1000}
+    setup.quality.setdefault("contact", {})["palm_in_tracker"] = {"position": position, "orientation": orientation}
+    _write(setup.out / "quality.yaml", setup.quality)
+    return ok
+
+
+# ---------------------------------------------------------------- plumbing
+
+
+def _write(path: Path, data: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    print(f"  wrote {path}", flush=True)
+
+
+def _contact_model(data: dict[str, Any]) -> ContactModel:
+    from services.quality.config import build_config
+
+    return build_config(data, {}).contact
+
+
+def parse(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="graspq calibrate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("step", choices=STEPS, help="which check to run")
+    p.add_argument("--sim", action="store_true", help="a simulated rig: place the probe through sim/scene")
+    p.add_argument("--rig", help="rig name (GRASPQ_RIG; default default)")
+    p.add_argument("--quality-config", help="the quality config with the current contact section (config/quality.yaml)")
+    p.add_argument("--out", help="folder for the written config (default calibration/<timestamp>)")
+    p.add_argument("--probe-radius", type=float, default=0.002, help="probe ball radius, m (0.002)")
+    p.add_argument("--press", type=float, default=0.3, help="N: a press starts above this force (0.3)")
+    p.add_argument("--fingers", default=",".join(FINGERS), help="comma-separated fingers (all four)")
+    p.add_argument("--boresight", action="store_true", help="boresight the probe receiver when it reads off")
+    add_zenoh_args(p)
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
+    try:
+        rig = rig_name(args.rig)
+        options = zenoh_options(args)
+        fingers = [f.strip() for f in args.fingers.split(",") if f.strip()]
+        if not fingers or any(f not in FINGERS for f in fingers):
+            raise ValueError(f"--fingers: expected names from {', '.join(FINGERS)}, got {args.fingers!r}")
+        if not 0 < args.probe_radius < 0.05:
+            raise ValueError(f"--probe-radius: expected metres in (0, 0.05), got {args.probe_radius}")
+        if not args.press > 0:
+            raise ValueError(f"--press: expected newtons > 0, got {args.press}")
+        path = Path(args.quality_config) if args.quality_config else ROOT / "config" / "quality.yaml"
+        try:
+            quality = yaml.safe_load(path.read_text()) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            raise ValueError(f"--quality-config: cannot read {str(path)!r} ({exc.__class__.__name__})") from None
+        if not isinstance(quality, dict):
+            raise ValueError(f"--quality-config: {str(path)!r} is not a mapping")
+        contact = _contact_model(quality)
+    except ValueError as exc:
+        print(f"graspq calibrate: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    out = Path(args.out) if args.out else Path("calibration") / time.strftime("%Y%m%d-%H%M%S")
+    try:
+        with RigLink(options, rig) as link:
+            setup = Setup(link, contact, quality, out, args.sim, args.probe_radius, args.press, fingers)
+            link.wait_streams()
+            steps = STEPS[:-1] if args.step == "all" else (args.step,)
+            ok = True
+            for step in steps:
+                if step == "sign":
+                    passed = step_sign(setup)
+                elif step == "tare":
+                    passed = step_tare(setup)
+                elif step == "mounts":
+                    passed = step_mounts(setup)
+                else:
+                    passed = step_tracker(setup, args.boresight)
+                ok = ok and passed
+                if step == "sign" and not passed and args.step == "all":
+                    print("stopping: fix the sign first, the other steps depend on it", flush=True)
+                    break
+            if args.sim:
+                link.place_probe(None)
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "calibration.json").write_text(json.dumps(setup.report, indent=1, default=float))
+            print(f"{'all checks passed' if ok else 'some checks FAILED'}; measurements in {out / 'calibration.json'}")
+            return EXIT_OK if ok else EXIT_FAILED
+    except RigError as exc:
+        print(f"graspq calibrate: {exc}", file=sys.stderr)
+        return EXIT_RIG
+
+
+if __name__ == "__main__":
+    sys.exit(main())
