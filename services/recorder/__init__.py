@@ -1,0 +1,1 @@
+"""Record graspq streams to MCAP (JSON messages with a JSON Schema per channel) and replay them."""
