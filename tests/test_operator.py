@@ -1,20 +1,26 @@
-"""The operator's waits follow the world's clock, from a real truth stream through a router."""
+"""The operator's waits follow the world's clock, from a real truth stream through a router; the
+monitor and the judge of a hold window; the world's pace."""
 
 from __future__ import annotations
 
 import threading
 import time
 from collections.abc import Iterator
+from typing import Any
 
 import pytest
 import zenoh
 
 from common.keys import Keys
 from common.messages import pack
+from common.service import Service, ServiceConfig
+from common.session import ZenohOptions
 from services.world import operator as op
-from services.world.operator import Operator
+from services.world.health import Monitor, judge
+from services.world.operator import GraspRecord, Operator
 from services.world.scenario import load as load_scenario
-from tests.helpers import ROOT, client
+from services.world.world import Pace
+from tests.helpers import ROOT, client, wait_for
 
 pytestmark = pytest.mark.timeout(60)
 RIG = "optest"
@@ -97,3 +103,73 @@ def test_without_a_world_clock_the_wall_clock_counts(world: tuple[zenoh.Session,
     aborted: list[float] = []
     assert operator.wait_world(lambda s: aborted.append(s) or True, 0.2) is True
     assert aborted == [0.2]
+
+
+def record_of(metric_times: list[float], truth: list[dict[str, Any]] | None = None) -> GraspRecord:
+    """A hold window from 0 to 1 s with metrics at ``metric_times`` and the grasp's fingers held."""
+    scenario = load_scenario(ROOT / "config/scenarios/paper.yaml")
+    grasp = scenario.grasps[0]
+    held = {"in_contact": dict.fromkeys(grasp.fingers, True), "pace": 1.0, "behind": False}
+    record = GraspRecord(grasp, 0.4, complete=True, opened=0.0, closed=1.0)
+    record.metrics = [{} for _ in metric_times]
+    record.metric_times = list(metric_times)
+    record.truth = truth if truth is not None else [held] * 100
+    record.truth_times = [i / 100 for i in range(len(record.truth))]
+    return record
+
+
+def test_a_full_window_is_valid_and_each_gap_shortfall_or_lag_is_not() -> None:
+    steady = [i / 100 for i in range(100)]
+    assert judge(record_of(steady), expected_rate=100.0) == []
+    gap = [t for t in steady if not 0.2 < t < 0.9]
+    record = record_of(gap)
+    record.stale_details = ["pose stale (0.4 s old)", "pose stale (0.6 s old)", "joints stale (0.01 s old)"]
+    problems = judge(record, expected_rate=100.0)
+    expected = [("stale", "tracker"), ("stale", "hand"), ("few", "quality")]  # the most named stream first
+    assert [(p.kind, p.service) for p in problems] == expected
+    assert problems[0].text.startswith("no metrics for 0.7 s (quality: pose stale (0.6 s old))")
+    behind = [{**t, "pace": 0.2, "behind": True} for t in record_of(steady).truth]
+    assert [p.kind for p in judge(record_of(steady, behind), 100.0)] == ["behind"]
+    loose = [{**t, "in_contact": {}} for t in record_of(steady).truth]
+    assert [p.kind for p in judge(record_of(steady, loose), 100.0)] == ["held"]
+    refused = record_of(steady)
+    refused.metrics = [{"fingers": {"index": "contact", "middle": "outside_valid_region"}} for _ in steady]
+    problems = judge(refused, 100.0)
+    assert [(p.kind, p.service) for p in problems] == [("sensor", "tactile")]
+    assert problems[0].text == "the middle sensor was outside valid region in 100 of 100 sets"
+
+
+def test_the_pace_is_simulated_seconds_per_wall_second() -> None:
+    pace = Pace(window=0.5)
+    assert pace.update(0.0, 0.0) == 1.0  # too little history to say
+    rates = [pace.update(0.01 * i, 0.003 * i) for i in range(1, 200)]
+    assert rates[-1] == pytest.approx(0.3)
+
+
+def test_the_monitor_sees_a_degraded_service_a_restart_and_a_servo_off(router: str) -> None:
+    """Real services' status queryables through the router; the monitor polls them."""
+    config = ServiceConfig(rig=RIG, zenoh=ZenohOptions(connect=[router]), log_level="WARNING")
+    record = record_of([])
+    with client(router) as session:
+        monitor = Monitor(session, Keys(RIG), ("tactile", "hand"))
+        try:
+            with Service("tactile", config) as tactile:
+                tactile.set_state("running")
+                wait_for(lambda: "tactile" in monitor.status, timeout=20)
+                monitor.open(record)
+                tactile.set_state("degraded", "port 0 lost")
+                wait_for(lambda: any(p.kind == "fault" for p in record.problems), timeout=20)
+            with Service("tactile", config) as again:  # same name, new uptime: a restart
+                again.set_state("running")
+                wait_for(lambda: any(p.kind == "restarted" for p in record.problems), timeout=20)
+            with Service("hand", config) as hand:
+                hand.set_state("running")
+                hand.add_status("control", lambda: {"servo": False, "servo_reason": "fault"})
+                wait_for(lambda: any(p.service == "hand" for p in record.problems), timeout=20)
+            monitor.open(None)
+        finally:
+            monitor.close()
+    texts = [p.text for p in record.problems]
+    assert "tactile degraded: port 0 lost" in texts
+    assert "the hand's servo was off (fault)" in texts
+    assert "tactile" in monitor.died  # a restart counts as a death for the exit code

@@ -14,7 +14,8 @@ import pytest
 
 from services.world.rig import NICE, ROOT, Rig
 from services.world.scenario import load as load_scenario
-from tests.helpers import Proc, free_port
+from services.world.up import EXIT_INTERRUPTED, EXIT_INVALID, EXIT_OK
+from tests.helpers import Proc, free_port, wait_for
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -37,11 +38,14 @@ def test_short_run_agrees_with_ground_truth(tmp_path: Path) -> None:
     with Proc(*args) as up:
         code = up.popen.wait(150)
         stdout = up.popen.stdout.read().decode() if up.popen.stdout else ""
-    assert code == 0, stdout + up.output()
+    assert code == EXIT_OK, stdout + up.output()
     assert "Q_LRW" in stdout and (tmp_path / "results.md").is_file() and (tmp_path / "results.csv").is_file()
+    assert f"graspq query quality/latest --rig {rig} --connect" in stdout  # the rig's name, not the default's
+    assert "all 2 grasps valid" in stdout and "invalid" not in stdout
     rows = {row["grasp"]: row for row in json.loads((tmp_path / "results.json").read_text())}
     assert set(rows) == {"I", "VIII"}
     for row in rows.values():
+        assert row["valid"] is True and row["reason"] == "", row
         assert row["complete"] and row["samples"] >= 20
         assert row["fingers_in_contact"] == ["index", "middle", "thumb"]
         # force closure as the truth says, on (nearly) every synchronised set
@@ -72,7 +76,7 @@ def test_ctrl_c_stops_everything_and_prints_what_was_measured(tmp_path: Path) ->
         os.kill(up.pid, signal.SIGINT)
         code = up.popen.wait(60)
         rest = up.popen.stdout.read().decode() if up.popen.stdout else ""
-    assert code == 130, "\n".join(lines) + rest + up.output()
+    assert code == EXIT_INTERRUPTED, "\n".join(lines) + rest + up.output()
     assert "interrupted" in rest and "Q_LRW" in rest
     rows = json.loads((tmp_path / "results.json").read_text())
     assert rows and rows[0]["grasp"] == "I" and rows[0]["complete"]
@@ -80,8 +84,33 @@ def test_ctrl_c_stops_everything_and_prints_what_was_measured(tmp_path: Path) ->
     assert ptys() <= before
 
 
+def test_keep_running_prints_the_table_when_the_experiment_ends(tmp_path: Path) -> None:
+    """The table comes when the grasps are done, with the rig left up; Ctrl-C then ends a
+    finished run with its own exit code, not as an interrupted one."""
+    rig = f"upk{os.getpid()}"
+    args = ["-m", "services.world.up", "--headless", "--grasps", "I", "--duration", "0.6", "--keep-running"]
+    args += ["--rig", rig, "--port", str(free_port()), "--out", str(tmp_path)]
+    with Proc(*args) as up:
+        wait_for(lambda: (tmp_path / "results.json").is_file() or up.popen.poll() is not None, timeout=150)
+        assert up.popen.poll() is None and leftovers(rig), "results written while the rig stays up"
+        time.sleep(1.0)  # the table and the commands follow the results files
+        os.kill(up.pid, signal.SIGINT)
+        code = up.popen.wait(60)
+        text = up.popen.stdout.read().decode() if up.popen.stdout else ""
+    assert "Q_LRW" in text and "Ctrl-C to stop" in text, text + up.output()
+    assert text.index("Q_LRW") < text.index("Ctrl-C to stop")  # the table came before the Ctrl-C
+    row = json.loads((tmp_path / "results.json").read_text())[0]
+    assert code == (EXIT_OK if row["valid"] else EXIT_INVALID), text + up.output()
+    assert "interrupted" not in text
+    assert not leftovers(rig)
+
+
 def test_bad_flags_name_the_field() -> None:
-    for flags, field in ((["--grasps", "XI"], "--grasps"), (["--duration", "-1"], "--duration")):
+    for flags, field in (
+        (["--grasps", "XI"], "--grasps"),
+        (["--duration", "-1"], "--duration"),
+        (["--inject", "kill:nobody"], "--inject"),
+    ):
         with Proc("-m", "services.world.up", *flags) as up:
             code = up.popen.wait(30)
         assert code == 2 and field in up.output()

@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from common.service import add_common_args, common_config, parse_or_exit, run
+from common.settings import load_yaml
 from services.world.scenario import ScenarioError
 from services.world.scenario import load as load_scenario
 from services.world.world import WorldConfig
@@ -13,6 +14,8 @@ from services.world.world import main as world_main
 
 
 def build(args: argparse.Namespace) -> WorldConfig:
+    if args.scenario:
+        load_yaml(args.scenario, "--scenario")  # a missing or malformed file: the one error every command gives
     try:
         load_scenario(args.scenario)  # check it before any device is made
     except ScenarioError as exc:

@@ -17,6 +17,7 @@ from scipy.spatial.transform import Rotation
 from common.client import get
 from common.keys import Keys
 from common.messages import MessageError, Metrics, unpack_map
+from services.world.health import Monitor, Problem, judge
 from services.world.scenario import Grasp, Scenario
 
 log = logging.getLogger("graspq.operator")
@@ -37,6 +38,13 @@ class GraspRecord:
     metrics: list[dict[str, Any]] = field(default_factory=list)
     truth: list[dict[str, Any]] = field(default_factory=list)
     complete: bool = False
+    run: bool = True  # False: the experiment stopped before this grasp
+    opened: float | None = None  # monotonic s: the hold window's start and end
+    closed: float | None = None
+    metric_times: list[float] = field(default_factory=list)  # monotonic s of each arrival
+    truth_times: list[float] = field(default_factory=list)
+    problems: list[Problem] = field(default_factory=list)  # seen by the Monitor
+    stale_details: list[str] = field(default_factory=list)  # the quality service's, in the window
 
 
 class Collector:
@@ -61,6 +69,7 @@ class Collector:
             self.latest = metrics
             if self._record is not None:
                 self._record.metrics.append(metrics)
+                self._record.metric_times.append(time.monotonic())
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
         try:
@@ -73,10 +82,16 @@ class Collector:
                 self.clock = float(clock)
             if self._record is not None:
                 self._record.truth.append(truth)
+                self._record.truth_times.append(time.monotonic())
 
     def open(self, record: GraspRecord | None) -> None:
+        """Collect into ``record`` from now on (None: stop); the window's ends are its times."""
         with self._lock:
+            if self._record is not None and self._record.closed is None:
+                self._record.closed = time.monotonic()
             self._record = record
+            if record is not None:
+                record.opened = time.monotonic()
 
     def close(self) -> None:
         self.open(None)
@@ -87,13 +102,27 @@ class Collector:
 class Operator:
     """Runs the grasps of a scenario against a running rig."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, scenario: Scenario, hold: float | None = None):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        scenario: Scenario,
+        hold: float | None = None,
+        monitor: Monitor | None = None,
+    ):
         self.session = session
         self.keys = keys
         self.scenario = scenario
         self.hold = scenario.hold if hold is None else hold
         self.collector = Collector(session, keys)
+        self.monitor = monitor
         self.records: list[GraspRecord] = []
+
+    def _window(self, record: GraspRecord | None) -> None:
+        log.debug("hold window %s", "opens" if record is not None else "closes")
+        self.collector.open(record)
+        if self.monitor is not None:
+            self.monitor.open(record)
 
     def put_json(self, key: str, value: Any) -> None:
         """A command (scene, target, servo): sent once, so it waits for room rather than being
@@ -164,6 +193,8 @@ class Operator:
                 self.records.append(record)
                 notify = on_grasp or (lambda *_: None)
                 notify(i, grasp, "placing")
+                # servo on for every grasp: after a hand fault the hand keeps it off until asked
+                self.put_json(self.keys.of("hand", "servo"), "on")
                 self._scene(grasp)
                 self.set_params(obj.mu)
                 notify(i, grasp, "closing")
@@ -172,9 +203,11 @@ class Operator:
                 if self.wait_world(wait, self.scenario.settle):
                     return self.records
                 notify(i, grasp, "holding")
-                self.collector.open(record)
-                aborted = self.wait_world(wait, self.hold)
-                self.collector.open(None)
+                self._window(record)
+                try:
+                    aborted = self.wait_world(wait, self.hold)
+                finally:
+                    self._window(None)
                 if aborted:
                     return self.records
                 record.complete = True
@@ -184,21 +217,40 @@ class Operator:
                 self._scene(None)
             return self.records
         finally:
-            self.collector.open(None)
+            self._window(None)
             self.put_json(self.keys.of("hand", "target"), {"pose": self.scenario.open_pose})
             self.put_json(self.keys.of("hand", "servo"), "off")
 
 
+def not_run(grasp: Grasp, mu: float, why: str) -> GraspRecord:
+    """The record of a grasp the experiment never reached (shown invalid, with ``why``)."""
+    record = GraspRecord(grasp, mu, run=False)
+    record.problems.append(Problem("cut", None, f"not run: {why}"))
+    return record
+
+
 def summarise(
-    record: GraspRecord, evaluate: Callable[[dict[str, Any]], dict[str, Any]], edges: int, rho: float
+    record: GraspRecord,
+    evaluate: Callable[[dict[str, Any]], dict[str, Any]],
+    edges: int,
+    rho: float,
+    expected_rate: float = 0.0,
 ) -> dict[str, Any]:
-    """Mean and spread of both measures for both cases, for the pipeline and for the truth."""
+    """Mean and spread of both measures for both cases, for the pipeline and for the truth; and
+    whether the grasp is valid (``valid``, ``reason``, ``log``: the service whose log tells more).
+    An invalid grasp's measured values are None: they were not measured, whatever they read."""
+    problems = judge(record, expected_rate) if record.run else list(record.problems)
     out: dict[str, Any] = {
         "grasp": record.grasp.name,
         "object": record.grasp.object,
         "mu": record.mu,
         "samples": len(record.metrics),
         "complete": record.complete,
+        "valid": not problems,
+        "reason": "; ".join(p.text for p in problems),
+        "log": next((p.service for p in problems if p.service), None),
+        "logs": list(dict.fromkeys(p.service for p in problems if p.service)),
+        "hold_s": record.closed - record.opened if record.opened is not None and record.closed is not None else None,
     }
     truth_results: list[dict[str, Any] | None] = []
     for truth in record.truth:
@@ -214,17 +266,18 @@ def summarise(
             "contacts": [{"position": c["position"], "force": c["force"]} for c in contacts],
         }
         truth_results.append(evaluate(grasp))
+    metrics = record.metrics if not problems else []
     for case in CASES:
         for value in VALUES:
-            measured = [m[case][value] for m in record.metrics if m.get(case)]
+            measured = [m[case][value] for m in metrics if m.get(case)]
             true = [t[case][value] for t in truth_results if t and t.get(case)]
             out[f"{case}.{value}"] = _stats(measured)
             out[f"truth.{case}.{value}"] = _stats(true)
-    closure = [bool(m["unit"]["force_closure"]) for m in record.metrics]
+    closure = [bool(m["unit"]["force_closure"]) for m in metrics]
     truth_closure = [bool(t["unit"]["force_closure"]) for t in truth_results if t]
     out["force_closure"] = float(np.mean(closure)) if closure else None
     out["truth.force_closure"] = float(np.mean(truth_closure)) if truth_closure else None
-    out["fingers_in_contact"] = sorted({c["finger"] for m in record.metrics for c in m.get("contacts", [])})
+    out["fingers_in_contact"] = sorted({c["finger"] for m in metrics for c in m.get("contacts", [])})
     return out
 
 

@@ -12,11 +12,12 @@ contact torques act on the very next step and the joint dynamics stay stable.
 from __future__ import annotations
 
 import threading
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
-from common.kinematics import HandModel, default_mounts
+from common.kinematics import HandModel, SensorMount, mount_matrices
 from common.messages import FINGERS
 from services.quality.contacts import invert
 from services.world.scenario import SceneObject
@@ -43,6 +44,7 @@ class ContactWorld:
         dome_radius: float,
         creep: float = 0.02,
         damping: float = 20.0,
+        mounts: Mapping[str, SensorMount] | None = None,
     ) -> None:
         self.hand = hand
         self.k = stiffness
@@ -51,7 +53,7 @@ class ContactWorld:
         self.creep = creep
         self.damping = damping  # N s/m along the normal: the pad's losses, and what keeps the
         # hand's PD loop (closed over CAN, a few ms late) stable against a stiff contact
-        self._mounts = np.stack([default_mounts()[f].matrix for f in FINGERS])  # (4, 4, 4)
+        self._mounts = mount_matrices(mounts)  # (4, 4, 4), the sensors' true mounts (default: the defaults)
         self._axes = np.array([[joint.axis for joint in finger.joints] for finger in hand.fingers])  # (4, 4, 3)
         self._lock = threading.Lock()
         self._object: SceneObject | None = None

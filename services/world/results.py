@@ -1,4 +1,8 @@
-"""The experiment's table in the paper's Table I layout, printed and written as Markdown, CSV, JSON."""
+"""The experiment's table in the paper's Table I layout, printed and written as Markdown, CSV, JSON.
+
+An invalid grasp (``valid`` false, ``reason`` says why) shows ``invalid`` where its values would be:
+nothing it read is shown as measured.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +11,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from rich import box
 from rich.table import Table
 
 COLUMNS = [
@@ -23,40 +28,58 @@ def cell(stats: dict[str, float | None] | None) -> str:
     return f"{stats['mean']:.5f} ± {stats['std']:.5f}"
 
 
+def measured_cell(row: dict[str, Any], key: str, mark: str = "invalid") -> str:
+    return cell(row.get(key)) if row.get("valid", True) else mark
+
+
+def validity(row: dict[str, Any], why: bool = True) -> str:
+    """``yes``, or ``no`` and the reason (``why``; the console prints the reasons below the table)."""
+    if row.get("valid", True):
+        return "yes"
+    return f"no: {row.get('reason') or 'unknown'}" if why else "NO"
+
+
 def rich_table(rows: list[dict[str, Any]], title: str) -> Table:
-    table = Table(title=title)
-    for name in ("grasp", "object", "mu", "n"):
+    """Table I for the console; ``valid`` comes second so that a narrow terminal never hides it,
+    and an invalid grasp's values are a dash there (its row is red; the reasons follow the table)."""
+    table = Table(title=title, box=box.SIMPLE_HEAD, collapse_padding=True, pad_edge=False)  # fits 80 columns
+    for name in ("grasp", "valid", "object", "mu", "n"):
         table.add_column(name)
     for _, label in COLUMNS:
-        table.add_column(label, justify="right")
+        table.add_column(label, justify="right", min_width=7)  # a value wraps at its ±, never cut
     table.add_column("FC (truth)")
     for row in rows:
         table.add_row(
             row["grasp"],
+            validity(row, why=False),
             row["object"],
             f"{row['mu']:.1f}",
             str(row["samples"]),
-            *(cell(row.get(key)) for key, _ in COLUMNS),
-            _closure(row),
+            *(measured_cell(row, key, "—") for key, _ in COLUMNS),
+            _closure(row, "—"),
+            style=None if row.get("valid", True) else "red",
         )
     return table
 
 
-def _closure(row: dict[str, Any]) -> str:
+def _closure(row: dict[str, Any], mark: str = "invalid") -> str:
     def frac(x: float | None) -> str:
         return "-" if x is None else f"{x:.0%}"
 
-    return f"{frac(row.get('force_closure'))} ({frac(row.get('truth.force_closure'))})"
+    measured = frac(row.get("force_closure")) if row.get("valid", True) else mark
+    return f"{measured} ({frac(row.get('truth.force_closure'))})"
 
 
 def markdown(rows: list[dict[str, Any]], title: str) -> str:
-    head = ["Grasp", "Object", "mu", "n", *(label for _, label in COLUMNS), "FC (truth)"]
+    head = ["Grasp", "Object", "mu", "n", *(label for _, label in COLUMNS), "FC (truth)", "Valid"]
     lines = [
         f"# {title}",
         "",
         "Mean ± standard deviation over each grasp's hold window (N; rho = 1).",
         "Case A: unit primitive forces; case B: primitives of the measured force magnitude.",
         "Q_LRW: each finger force bounded; Q'_LRW: the sum of finger forces bounded.",
+        "An invalid grasp was not measured (a fault, a dead service, a stale stream, too few metrics);",
+        "its Valid cell says why.",
         "",
         "| " + " | ".join(head) + " |",
         "|" + "---|" * len(head),
@@ -67,8 +90,9 @@ def markdown(rows: list[dict[str, Any]], title: str) -> str:
             row["object"],
             f"{row['mu']:.1f}",
             str(row["samples"]),
-            *(cell(row.get(key)) for key, _ in COLUMNS),
+            *(measured_cell(row, key) for key, _ in COLUMNS),
             _closure(row),
+            validity(row).replace("|", "/"),
         ]
         lines.append("| " + " | ".join(cells) + " |")
     lines += [
@@ -97,6 +121,8 @@ def write(rows: list[dict[str, Any]], folder: Path, title: str) -> list[Path]:
                 "object",
                 "mu",
                 "samples",
+                "valid",
+                "reason",
                 "force_closure",
                 "truth_force_closure",
                 *(f"{k}.{s}" for k in keys for s in ("mean", "std")),
@@ -110,6 +136,8 @@ def write(rows: list[dict[str, Any]], folder: Path, title: str) -> list[Path]:
                     row["object"],
                     row["mu"],
                     row["samples"],
+                    row.get("valid", True),
+                    row.get("reason", ""),
                     row.get("force_closure"),
                     row.get("truth.force_closure"),
                     *(row[k][s] for k in keys for s in ("mean", "std")),

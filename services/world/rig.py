@@ -19,6 +19,7 @@ from typing import IO, Any
 
 import yaml
 
+from common import security
 from services.world.scenario import Scenario
 
 log = logging.getLogger("graspq.up")
@@ -31,6 +32,8 @@ PR_SET_PDEATHSIG = 1
 #: the fingers bounce on the object (measured: with one CPU hog, 7 of 16 grasps lacked force
 #: closure, against 2 of 22 with this)
 NICE = {"world": -10, "hand": -10}
+#: metrics per second the rig's quality service publishes (its ``max_rate``)
+METRICS_RATE = 100.0
 
 
 def _die_with_parent() -> None:
@@ -79,7 +82,7 @@ def quality_settings(scenario: Scenario) -> dict[str, Any]:
     return {
         "edges": scenario.edges,
         "rho": scenario.rho,
-        "max_rate": 100,
+        "max_rate": METRICS_RATE,
         "contact": {
             "hand": scenario.hand,
             "dome_radius": scenario.dome_radius,
@@ -104,6 +107,8 @@ class Rig:
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self._files: list[IO[bytes]] = []
         self._tmp = tempfile.TemporaryDirectory(prefix="graspq-up-")
+        #: this run's credentials (a fresh password per role, gone with the run): docs/security.md
+        self.credentials = security.prepare(Path(self._tmp.name) / "secrets", rig)
 
     def _spawn(self, name: str, *args: str) -> subprocess.Popen[bytes]:
         self.logs.mkdir(parents=True, exist_ok=True)
@@ -127,15 +132,18 @@ class Rig:
                 log.warning("%s runs at normal priority (raising it needs root or CAP_SYS_NICE)", name)
         return proc
 
-    def _common(self) -> list[str]:
-        return ["--connect", self.endpoint, "--rig", self.rig]
+    def _common(self, role: str) -> list[str]:
+        """Where the router is, the rig, and the login of ``role`` (its own user and password)."""
+        login = ["--zenoh-config", str(self.credentials.config(role))]
+        return ["--connect", self.endpoint, "--rig", self.rig, *login]
 
     def start(self, timeout: float = 30.0) -> dict[str, str]:
         """Router, world (devices on ptys), then the four services; returns the device paths."""
-        self._spawn("router", "-m", "common.router", "--listen", self.endpoint)
+        secrets = ["--rig", self.rig, "--secrets", str(self.credentials.directory)]
+        self._spawn("router", "-m", "common.router", "--listen", self.endpoint, *secrets)
         ready = Path(self._tmp.name) / "devices.json"
         scenario_args = ["--scenario", self.scenario_path] if self.scenario_path else []
-        self._spawn("world", "-m", "services.world", *self._common(), *scenario_args, "--ready-file", str(ready))
+        self._spawn("world", "-m", "services.world", *self._common("world"), *scenario_args, "--ready-file", str(ready))
         deadline = time.monotonic() + timeout
         while not ready.exists():
             self._check_alive()
@@ -148,10 +156,10 @@ class Rig:
         # The simulated hand shares two cores with six other processes, so its frames jitter far
         # more than a real hand's: a 150 ms watchdog still catches a dead bus at once.
         hand = ["--interface", "slcan", "--channel", devices["hand"], "--watchdog-periods", "50"]
-        self._spawn("hand", "-m", "services.hand", *self._common(), *hand)
-        self._spawn("tactile", "-m", "services.tactile", *self._common(), "--port", devices["tactile"])
-        self._spawn("tracker", "-m", "services.tracker", *self._common(), "--port", devices["tracker"])
-        self._spawn("quality", "-m", "services.quality", *self._common(), "--config", str(settings))
+        self._spawn("hand", "-m", "services.hand", *self._common("hand"), *hand)
+        self._spawn("tactile", "-m", "services.tactile", *self._common("tactile"), "--port", devices["tactile"])
+        self._spawn("tracker", "-m", "services.tracker", *self._common("tracker"), "--port", devices["tracker"])
+        self._spawn("quality", "-m", "services.quality", *self._common("quality"), "--config", str(settings))
         return dict(devices)
 
     def _check_alive(self) -> None:
@@ -163,6 +171,19 @@ class Rig:
         """Raise if any process has died."""
         self._check_alive()
 
+    def exited(self) -> list[tuple[str, int]]:
+        """``(name, exit code)`` of every process that has ended (a signal's code is negative)."""
+        return [(name, proc.returncode) for name, proc in self.procs.items() if proc.poll() is not None]
+
+    def log_of(self, name: str) -> Path:
+        return self.logs / f"{name}.log"
+
+    def signal(self, name: str, sig: signal.Signals) -> None:
+        """Send ``sig`` to one process by its PID (fault injection: SIGKILL, SIGSTOP, SIGCONT)."""
+        proc = self.procs[name]
+        if proc.poll() is None:
+            os.kill(proc.pid, sig)
+
     def stop(self, timeout: float = 10.0) -> None:
         """SIGTERM each process by PID, services before the world and the router; SIGKILL laggards."""
         order = ["quality", "tracker", "tactile", "hand", "world", "router"]
@@ -170,6 +191,7 @@ class Rig:
             proc = self.procs.get(name)
             if proc is None or proc.poll() is not None:
                 continue
+            os.kill(proc.pid, signal.SIGCONT)  # a stopped process (fault injection) cannot end
             os.kill(proc.pid, signal.SIGTERM)
             try:
                 proc.wait(timeout)

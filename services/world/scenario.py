@@ -11,7 +11,7 @@ import numpy as np
 import yaml
 from scipy.spatial.transform import Rotation
 
-from common.kinematics import HandModel
+from common.kinematics import HandModel, SensorMount, default_mounts, mounts_from_config
 from common.messages import FINGERS
 from services.quality.config import transform_of
 from services.world.geometry import Shape
@@ -19,6 +19,13 @@ from services.world.geometry import Shape
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_SCENARIO = ROOT / "config" / "scenarios" / "paper.yaml"
 HAND_POSES = ROOT / "config" / "hand.yaml"
+
+
+#: the calibration probe every scenario has: a smooth ball (little friction, so a press on it is
+#: close to the line of centres) on a tracker receiver whose origin is the ball's centre
+PROBE = "probe"
+PROBE_RADIUS = 0.002  # m
+PROBE_MU = 0.1
 
 
 class ScenarioError(ValueError):
@@ -58,6 +65,8 @@ class Scenario:
     tangential_stiffness: float = 150.0  # N/m
     damping: float = 20.0  # N s/m, normal
     dome_radius: float = 0.012
+    # the simulated sensors' true mounts (distal link -> dome centre and axes), ``contact.mounts``
+    mounts: dict[str, SensorMount] = field(default_factory=default_mounts)
     force_noise: float = 0.02  # N, std per axis
     position_noise: float = 0.0  # m, std of the tracker position
     settle: float = 1.5
@@ -76,7 +85,7 @@ class Scenario:
         posture (plus ``offset``), so closing towards the target presses on it.
         """
         obj = self.objects[grasp.object]
-        centres = self.model().sensor_frames(grasp.target)[:, :3, 3]
+        centres = self.model().sensor_frames(grasp.target, self.mounts)[:, :3, 3]
         chosen = [FINGERS.index(f) for f in grasp.fingers]
         thumb = [i for i in chosen if FINGERS[i] == "thumb"]
         others = [i for i in chosen if FINGERS[i] != "thumb"]
@@ -149,6 +158,8 @@ def parse(data: dict[str, Any], name: str = "scenario") -> Scenario:
             _num(spec, "mu", 0.5, where),
             _vec(spec.get("receiver", [0.0, 0.0, 0.0]), 3, f"{where}receiver"),
         )
+    # the calibration probe of `graspq calibrate` (docs/hardware.md), unless the scenario has its own
+    objects.setdefault(PROBE, SceneObject(PROBE, Shape("sphere", (PROBE_RADIUS,)), PROBE_MU, np.zeros(3)))
     poses = _poses()
     grasps = []
     raw_grasps = data.get("grasps")
@@ -193,6 +204,12 @@ def parse(data: dict[str, Any], name: str = "scenario") -> Scenario:
         palm = transform_of(data.get("palm_in_tracker", {}), "palm_in_tracker")
     except ValueError as exc:
         raise ScenarioError(str(exc)) from None
+    try:
+        mounts = mounts_from_config(contact.get("mounts", {}) or {})
+    except AttributeError:
+        raise ScenarioError("contact.mounts: expected a mapping of finger to {xyz, rpy}") from None
+    except ValueError as exc:
+        raise ScenarioError(f"contact.{exc}") from None
     return Scenario(
         name=str(data.get("name", name)),
         objects=objects,
@@ -205,6 +222,7 @@ def parse(data: dict[str, Any], name: str = "scenario") -> Scenario:
         tangential_stiffness=_num(contact, "tangential_stiffness", 150.0, "contact."),
         damping=_num(contact, "damping", 20.0, "contact."),
         dome_radius=_num(contact, "dome_radius", 0.012, "contact.", 1e-4),
+        mounts=mounts,
         force_noise=_num(noise, "force", 0.02, "noise."),
         position_noise=_num(noise, "position", 0.0, "noise."),
         settle=_num(timing, "settle", 1.5, "timing."),

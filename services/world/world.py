@@ -2,16 +2,21 @@
 
 The services talk to these simulators exactly as to hardware (slcan on a pty for the hand, a pty
 each for the OptoForce DAQ and the Fastrak). The world listens on ``graspq/<rig>/sim/scene`` for
-the object to place and publishes its ground truth on ``graspq/<rig>/sim/truth``.
+the object to place and publishes its ground truth on ``graspq/<rig>/sim/truth``, with its pace:
+how fast its clock runs against the wall's. SIGUSR1/SIGUSR2 inject hand faults (tests).
 """
 
 from __future__ import annotations
 
+import collections
 import json
+import signal
+import threading
 import time
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
 import numpy as np
@@ -19,10 +24,8 @@ import zenoh
 from scipy.spatial.transform import Rotation
 
 from common.messages import FINGERS, MessageError, unpack_map
-from common.pty import Pty
 from common.service import Service, ServiceConfig
-from services.hand.simulator import AllegroSimulator
-from services.hand.slcan import SlcanDevice
+from services.hand.simulator import SlcanSimulator
 from services.quality.config import transform_of
 from services.tactile.simulator import OptoForceSimulator
 from services.tracker.simulator import FastrakSimulator
@@ -32,6 +35,15 @@ from services.world.scenario import load as load_scenario
 
 TRUTH_RATE = 100.0  # Hz
 OBJECT_STATION = 1
+#: the pace (simulated seconds per wall second) is measured over this much wall time, s
+PACE_WINDOW = 0.5
+#: below this pace the world is ``behind``: the host is too busy for it to keep the hand's stream
+#: (one position set per 3 ms period of simulated time) within four times its period, and the
+#: operator marks the grasp
+PACE_MIN = 0.25
+#: fault injection for tests, by signal to the world's PID: SIGUSR1 one garbled slcan line to the
+#: host, SIGUSR2 the hand silent for SILENCE_S (past the hand driver's watchdog)
+SILENCE_S = 0.6
 
 
 @dataclass
@@ -40,6 +52,21 @@ class WorldConfig(ServiceConfig):
     ready_file: str | None = None  # JSON with the device paths, written once they exist
     seed: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
+
+
+class Pace:
+    """Simulated seconds per wall second over the last ``window`` s of wall time."""
+
+    def __init__(self, window: float = PACE_WINDOW) -> None:
+        self.window = window
+        self._samples: collections.deque[tuple[float, float]] = collections.deque()
+
+    def update(self, wall: float, clock: float) -> float:
+        self._samples.append((wall, clock))
+        while len(self._samples) > 2 and wall - self._samples[1][0] >= self.window:
+            self._samples.popleft()
+        (w0, c0), (w1, c1) = self._samples[0], self._samples[-1]
+        return (c1 - c0) / (w1 - w0) if w1 - w0 >= self.window / 2 else 1.0
 
 
 def parse_scene(payload: bytes, encoding: str, scenario: Scenario) -> tuple[str | None, np.ndarray | None]:
@@ -70,17 +97,17 @@ class World:
             scenario.tangential_stiffness,
             scenario.dome_radius,
             damping=scenario.damping,
+            mounts=scenario.mounts,
         )
         self._stack = ExitStack()
         self._rng = np.random.default_rng(seed)
-        hand_pty = self._stack.enter_context(Pty())
-        slcan = self._stack.enter_context(SlcanDevice(hand_pty.master))
-        self.hand = self._stack.enter_context(AllegroSimulator(slcan, left=scenario.hand == "left"))
+        self.slcan = self._stack.enter_context(SlcanSimulator(left=scenario.hand == "left"))
+        self.hand = self.slcan.sim
         self.tactile = self._stack.enter_context(
             OptoForceSimulator(4, speed=1000, noise=scenario.force_noise, seed=seed)
         )
         self.tracker = self._stack.enter_context(FastrakSimulator())
-        self.devices = {"hand": hand_pty.path, "tactile": self.tactile.url, "tracker": self.tracker.path}
+        self.devices = {"hand": self.slcan.path, "tactile": self.tactile.url, "tracker": self.tracker.path}
         self.hand.set_joint_blocker(self._contact_step)
         self._tracker_pose(np.eye(4))
 
@@ -90,7 +117,9 @@ class World:
         self.hand.set_external_torque(tau)
         loads: dict[str | int, list[float]] = {finger: [0.0, 0.0, 0.0] for finger in FINGERS}
         for contact in self.physics.contacts():
-            loads[contact.finger] = [float(x) for x in contact.force_sensor]
+            # The DAQ measures the force on the sensor, the reaction to the force on the object
+            # (a press reads Fz < 0, as the real DAQ reports it); the tactile driver's sign undoes it.
+            loads[contact.finger] = [-float(x) for x in contact.force_sensor]
         self.tactile.set_forces(loads)
         return q_new
 
@@ -107,6 +136,13 @@ class World:
         self.physics.place(obj, object_in_palm)
         if object_in_palm is not None:
             self._tracker_pose(object_in_palm)
+
+    def silence(self, seconds: float = SILENCE_S) -> None:
+        """The hand sends nothing for ``seconds`` (a fault for tests), then streams again."""
+        self.hand.silent = True
+        timer = threading.Timer(seconds, setattr, (self.hand, "silent", False))
+        timer.daemon = True
+        timer.start()
 
     def truth(self) -> dict[str, Any]:
         obj = self.physics.object
@@ -139,8 +175,10 @@ def main(config: WorldConfig) -> int:
     try:
         with Service("world", config) as svc:
             svc.set_device(**world.devices, scenario=scenario.name)
-            if config.ready_file:
-                Path(config.ready_file).write_text(json.dumps(world.devices))
+            if config.ready_file:  # whole or not at all: the reader polls for the file
+                part = Path(config.ready_file + ".part")
+                part.write_text(json.dumps(world.devices))
+                part.replace(config.ready_file)
 
             def on_scene(sample: zenoh.Sample) -> None:
                 try:
@@ -152,13 +190,36 @@ def main(config: WorldConfig) -> int:
                 world.place(name, pose)
                 svc.log.info("scene: %s", name or "empty")
 
+            def on_fault(signum: int, frame: FrameType | None) -> None:
+                svc.counters.inc("injected")
+                if signum == signal.SIGUSR1:
+                    svc.log.warning("fault injected: one garbled slcan line to the hand service")
+                    world.slcan.garble()
+                else:
+                    svc.log.warning("fault injected: the hand silent for %.1f s", SILENCE_S)
+                    world.silence()
+
+            for sig in (signal.SIGUSR1, signal.SIGUSR2):
+                signal.signal(sig, on_fault)
             svc.declare(svc.session.declare_subscriber(svc.keys.of("sim", "scene"), on_scene))
             truth_pub = svc.publisher(svc.keys.of("sim", "truth"))
             svc.set_state("running")
             seq = 0
+            pace = Pace()
+            logged_behind = False
             while not svc.wait(1.0 / TRUTH_RATE):
                 seq += 1
-                svc.publish(truth_pub, {"v": 1, "stamp": time.time(), "seq": seq, **world.truth()})
+                truth = world.truth()
+                rate = pace.update(time.monotonic(), truth["clock"])
+                behind = rate < PACE_MIN
+                if behind and not logged_behind:
+                    svc.log.warning("behind: simulated time runs at %.2f of the wall clock's (host too busy)", rate)
+                    logged_behind = True
+                elif logged_behind and rate >= 2 * PACE_MIN:  # logged again only once well clear
+                    svc.log.info("keeping up again: simulated time runs at %.2f of the wall clock's", rate)
+                    logged_behind = False
+                message = {"v": 1, "stamp": time.time(), "seq": seq, **truth, "pace": rate, "behind": behind}
+                svc.publish(truth_pub, message)
     finally:
         world.close()
     return 0
