@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 from collections.abc import Callable
 from types import TracebackType
@@ -126,9 +127,20 @@ class Client:
         return dict(self._one(self.keys.status(service), timeout=timeout))
 
     def statuses(self, timeout: float = 2.0) -> list[dict[str, Any]]:
-        """The status of every service of the rig that answers within ``timeout``."""
-        replies = get(self._session, self.keys.status("*"), timeout=timeout)
-        return [dict(r) for r in replies if isinstance(r, dict)]
+        """The status of every service of the rig that answers within ``timeout``.
+
+        Each service with a liveliness token is asked by its exact key: a secured router refuses
+        wildcard queries (docs/security.md). Without any token, the wildcard is tried."""
+        try:
+            names = self.alive(timeout)
+        except zenoh.ZError:
+            names = []
+        keys = [self.keys.status(name) for name in names] or [self.keys.status("*")]
+        out: list[dict[str, Any]] = []
+        for key in keys:
+            with contextlib.suppress(QueryError):
+                out += [dict(r) for r in get(self._session, key, timeout=timeout) if isinstance(r, dict)]
+        return out
 
     def alive(self, timeout: float = 2.0) -> list[str]:
         """Names of the services whose liveliness token is up."""

@@ -19,6 +19,17 @@ from common.keys import check_rig
 DEFAULT_RIG = "default"
 
 
+def state_dir(env: Mapping[str, str] | None = None) -> Path:
+    """Where services keep what must survive a restart (run-time params, tare offsets):
+    ``$GRASPQ_STATE_DIR``, else ``$XDG_STATE_HOME/graspq``, else ``~/.local/state/graspq``."""
+    env = os.environ if env is None else env
+    explicit = env.get("GRASPQ_STATE_DIR")
+    if explicit:
+        return Path(explicit)
+    xdg = env.get("XDG_STATE_HOME")
+    return (Path(xdg) if xdg else Path.home() / ".local" / "state") / "graspq"
+
+
 def rig_name(value: str | None = None, env: Mapping[str, str] | None = None) -> str:
     """The rig: ``value`` (a ``--rig`` flag), then ``GRASPQ_RIG``, then ``default``; checked."""
     env = os.environ if env is None else env

@@ -8,16 +8,9 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from common.settings import state_dir
+
 VERSION = 1
-
-
-def state_dir() -> Path:
-    """``$GRASPQ_STATE_DIR``, else ``$XDG_STATE_HOME/graspq``, else ``~/.local/state/graspq``."""
-    explicit = os.environ.get("GRASPQ_STATE_DIR")
-    if explicit:
-        return Path(explicit)
-    xdg = os.environ.get("XDG_STATE_HOME")
-    return (Path(xdg) if xdg else Path.home() / ".local" / "state") / "graspq"
 
 
 def default_state_file(rig: str) -> Path:

@@ -22,6 +22,8 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from common.settings import state_dir
+
 log = logging.getLogger("graspq.tactile")
 
 #: samples averaged for a tare (50 ms at 1 kHz): the 15 Hz DAQ filter settles in about that
@@ -37,9 +39,8 @@ Magnitude = Callable[[str, Sequence[float]], float]  # (finger, counts - offsets
 
 
 def default_state_file(rig: str) -> Path:
-    """``$XDG_STATE_HOME/graspq/tactile-<rig>.json`` (``~/.local/state`` when unset)."""
-    base = os.environ.get("XDG_STATE_HOME") or os.path.join(os.path.expanduser("~"), ".local", "state")
-    return Path(base) / "graspq" / f"tactile-{rig}.json"
+    """``tactile-<rig>.json`` in :func:`common.settings.state_dir`."""
+    return state_dir() / f"tactile-{rig}.json"
 
 
 def load_offsets(path: Path | None) -> dict[str, Counts]:

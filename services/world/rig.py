@@ -120,7 +120,8 @@ class Rig:
             stdin=subprocess.DEVNULL,
             stdout=out,
             stderr=subprocess.STDOUT,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            # a simulated run starts from the configs, not from a previous run's params or tare
+            env={**os.environ, "PYTHONUNBUFFERED": "1", "GRASPQ_STATE_DIR": str(Path(self._tmp.name) / "state")},
             start_new_session=True,  # Ctrl-C reaches graspq up only; it stops these in order
             preexec_fn=_child_setup(NICE.get(name, 0)),
         )
