@@ -3,6 +3,9 @@ the facet-candidate search, and the fallback to the search when a check fails.""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.spatial import ConvexHull
@@ -117,13 +120,16 @@ def test_a_capped_hull_fails_and_the_search_gives_the_values():
     weights = np.stack([np.ones(4), mags])
     nan = np.full((4, 3), np.nan)
     args = (p, axes, nan, 0.5, 8, 10.0, reference, weights)
-    capped = lrw._core(*args, 1)
-    full = lrw._core(*args, hull.MAX_POINTS)
-    searched = lrw._core(*args, 0)
-    for a, b, c in zip(capped, full, searched, strict=True):
+    both = lrw.WANT_Q | lrw.WANT_Q_SUM
+    capped = lrw._core(*args, 1, both)
+    full = lrw._core(*args, hull.MAX_POINTS, both)
+    searched = lrw._core(*args, 0, both)
+    for a, b, c in zip(capped[:4], full[:4], searched[:4], strict=True):
         np.testing.assert_array_equal(a, c)  # every value came from the search
         np.testing.assert_allclose(b, c, rtol=1e-11)
     assert not capped[3].any()  # nothing unresolved
+    tried = lrw.RETRIED | lrw.SEARCHED_Q  # the hull failed twice, then the search
+    assert ((capped[4] & tried) == tried).all() and not full[4].any()
 
 
 def test_the_search_is_not_attempted_beyond_its_contact_limit():
@@ -131,8 +137,9 @@ def test_the_search_is_not_attempted_beyond_its_contact_limit():
     n = lrw.SEARCH_MAX_CONTACTS + 1
     p, axes, reference, mags = random_grasp(rng, n)
     args = (p, axes, np.full((n, 3), np.nan), 0.5, 6, 10.0, reference, np.stack([np.ones(n), mags]))
-    assert lrw._core(*args, hull.MAX_POINTS)[0].all()  # the hull alone scores this grasp
-    q, q_sum, closed, unresolved = lrw._core(*args, 1)  # a hull that fails at once
+    both = lrw.WANT_Q | lrw.WANT_Q_SUM
+    assert lrw._core(*args, hull.MAX_POINTS, both)[0].all()  # the hull alone scores this grasp
+    q, q_sum, closed, unresolved, _ = lrw._core(*args, 1, both)  # a hull that fails at once
     assert unresolved.all() and not closed.any() and not q.any() and not q_sum.any()
     with pytest.raises(lrw.QualityError, match=f"at most {lrw.SEARCH_MAX_CONTACTS} contacts, got {n}"):
         grasp_quality(p, axes, 0.5, 6, rho=10.0, reference=reference, method="search")
@@ -151,3 +158,75 @@ def test_hull_value_never_falls_below_the_search():
             assert q.q_lrw * (1 - 1e-13) <= value <= q.q_lrw * (1 + hull.STOP_REL) + hull.EPS_REL * 40
         else:
             assert status == hull.OPEN and not q.force_closure
+
+
+def fallback_case():
+    """The grasp on which the hull used to stop without progress (case A: after 55 points, h within
+    8.5e-12 of Q, the support point already in S) and the search took 0.2-1.2 s."""
+    case = json.loads((Path(__file__).parent / "data" / "fallback_6x12.json").read_text())
+    args = (np.array(case["positions"]), np.array(case["axes"]), case["mu"], case["m"])
+    return args, {
+        "rho": case["rho"],
+        "reference": np.array(case["reference"]),
+        "magnitudes": np.array(case["magnitudes"]),
+    }
+
+
+@pytest.mark.timeout(600)
+def test_the_near_coplanar_grasp_is_repaired_not_searched():
+    args, kw = fallback_case()
+    p, axes, mu, m = args
+    weights = np.stack([np.ones(len(p)), kw["magnitudes"]])
+    both = lrw.WANT_Q | lrw.WANT_Q_SUM
+    q, q_sum, closed, unresolved, fallbacks = lrw._core(
+        p, axes, np.full(p.shape, np.nan), mu, m, kw["rho"], kw["reference"], weights, hull.MAX_POINTS, both
+    )
+    assert closed.all() and not unresolved.any()
+    assert not fallbacks.any()  # no retry and no search: the hull finished on its own
+    w = wrenches(p, axes, kw["reference"], mu, m, kw["rho"])
+    assert hull.expand(w, np.ones(len(p)), 1e-9, hull.MAX_POINTS)[0] == hull.DONE
+    searched = grasp_quality(*args, **kw, method="search")
+    assert searched.measured is not None
+    want = [searched.unit.q_lrw, searched.unit.q_lrw_sum, searched.measured.q_lrw, searched.measured.q_lrw_sum]
+    np.testing.assert_allclose([q[0], q_sum[0], q[1], q_sum[1]], want, rtol=1e-12)
+
+
+def test_a_retry_at_the_coarser_tolerance_spares_the_search():
+    """A case B on which beneath-beyond's horizon did not close at EPS_REL (a point 3.7e-13 above
+    one facet and 6.6e-13 below its neighbour): the retry at RETRY_EPS_REL scores it."""
+    rng = np.random.default_rng(7)
+    for _ in range(2476):  # the 2,476th grasp of a sweep (3-6 contacts, m 4-16, mu 0.1-1)
+        n, m, mu = rng.integers(3, 7), int(rng.integers(4, 17)), rng.uniform(0.1, 1.0)
+        p = rng.normal(size=(n, 3))
+        p = 0.05 * p / np.linalg.norm(p, axis=1, keepdims=True)
+        axes, reference, mags = (
+            -p + 0.02 * rng.normal(size=(n, 3)),
+            0.01 * rng.normal(size=3),
+            rng.uniform(0.2, 8.0, size=n),
+        )
+    w = wrenches(p, axes, reference, mu, m, 10.0)
+    threshold = 1e-9 * mags.max() * np.linalg.norm(w, axis=2).max()
+    assert hull.expand(w, mags, threshold, hull.MAX_POINTS)[0] == hull.FAILED
+    status, value, _ = hull.expand(w, mags, threshold, hull.MAX_POINTS, hull.RETRY_EPS_REL)
+    assert status == hull.DONE
+    searched = grasp_quality(p, axes, mu, m, rho=10.0, reference=reference, magnitudes=mags, method="search")
+    assert searched.measured is not None
+    assert value == pytest.approx(searched.measured.q_lrw, rel=1e-12)
+    both = lrw.WANT_Q | lrw.WANT_Q_SUM
+    args = (p, axes, np.full((n, 3), np.nan), mu, m, 10.0, reference, np.stack([np.ones(n), mags]))
+    fallbacks = lrw._core(*args, hull.MAX_POINTS, both)[4]
+    assert fallbacks[1] == lrw.RETRIED
+
+
+def test_only_the_values_asked_for_are_computed():
+    args, kw = fallback_case()
+    full = grasp_quality(*args, **kw)
+    only_sum = grasp_quality(*args, **kw, values=("q_lrw_sum",))
+    only_q = grasp_quality(*args, **kw, values=("q_lrw",))
+    for a, b, c in ((full.unit, only_sum.unit, only_q.unit), (full.measured, only_sum.measured, only_q.measured)):
+        assert a is not None and b is not None and c is not None
+        assert np.isnan(b.q_lrw) and b.q_lrw_sum == a.q_lrw_sum and b.force_closure == a.force_closure
+        assert np.isnan(c.q_lrw_sum) and c.q_lrw == a.q_lrw and c.force_closure == a.force_closure
+    for bad in ((), ("q",), "q_lrw"):
+        with pytest.raises(ValueError, match="values: expected a non-empty selection"):
+            grasp_quality(*args, **kw, values=bad)

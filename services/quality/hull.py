@@ -15,9 +15,20 @@ A new facet's plane is the seen facet's plane turned about the horizon ridge unt
 point: with a the point's height above the seen facet (> 0) and b its height above the hidden
 neighbour (<= 0 up to ``EPS_REL``), a (n_g, d_g) - b (n_f, d_f) contains the ridge and the point
 and faces outwards. Each new facet is checked against its six vertices (``FIT_REL``), the horizon
-must close (each new 4-face shared by exactly two new facets), a point may not be added twice,
-and points and facets are capped. When a check fails the result is FAILED and the caller uses the
-facet-candidate search (``search.py``) instead, which is exact in every case.
+must close (each new 4-face shared by exactly two new facets), and points, facets and repairs are
+capped. When a check fails the result is FAILED; the caller retries once with a coarser
+visibility tolerance (``RETRY_EPS_REL``) and only then uses the facet-candidate search
+(``search.py``), which is exact in every case but grows as (2m)^(n-2).
+
+Near the answer many points of S lie on one facet of P (a facet of a Minkowski sum is a sum of
+faces, with many vertices), so they are coplanar to rounding. Heights within ``EPS_REL`` count as
+"on the plane", and the facets triangulating such a flat patch can end up tilted by a few 1e-12
+against each other: an earlier point of S then lies slightly above a later facet (conv(S) is not
+quite convex). The support point at that facet's normal is then that earlier point. It is not new,
+but it does see the facet, so it is inserted again (a repair): the facets that see it are replaced
+by the cone from it, as for a new point. The bounds hold throughout: the region bounded by the
+facets lies inside conv(S), so the least facet offset d is still <= Q, and every value returned is
+h at a unit vector.
 """
 
 from __future__ import annotations
@@ -37,9 +48,14 @@ STOP_REL = 1e-13
 FIT_REL = 1e-10
 #: each vertex of the initial simplex lies this far (times scale) off the span of the earlier ones
 SIMPLEX_REL = 1e-7
+#: the visibility tolerance of the one retry after a FAILED expansion (near-coplanar points that
+#: EPS_REL tells apart can make a horizon that does not close; seen about once in 60,000 cases)
+RETRY_EPS_REL = 1e-12
 #: caps on the points and the facets of the inner hull (5 contacts, m = 8 use about 70 and 4,000)
 MAX_POINTS = 1000
 MAX_FACETS = 1 << 18
+#: cap on the re-insertions of known points (repairs, see the module docstring) in one expansion
+MAX_REPAIRS = 100
 #: point indices (< MAX_POINTS + 7) are packed four to an int64 key in ``_link``
 _KEY_BITS = 15
 
@@ -377,15 +393,15 @@ def _link(fv: np.ndarray, fn: np.ndarray, hor: np.ndarray, slots: np.ndarray, nh
 
 
 @leaf
-def _known(pts: np.ndarray, npts: int, x: np.ndarray, eps: float) -> bool:
-    """Whether x is within eps (in every coordinate) of one of pts[:npts]."""
+def _find(pts: np.ndarray, npts: int, x: np.ndarray, eps: float) -> int:
+    """The index of a point of pts[:npts] within eps of x in every coordinate, or -1."""
     for p in range(npts):
         near = True
         for t in range(6):
             near &= abs(pts[p, t] - x[t]) <= eps
         if near:
-            return True
-    return False
+            return p
+    return -1
 
 
 @kernel
@@ -404,7 +420,9 @@ def _scale(w: np.ndarray, s: np.ndarray) -> float:
 
 
 @kernel
-def expand(w: np.ndarray, s: np.ndarray, threshold: float, max_points: int) -> tuple[int, float, int]:
+def expand(
+    w: np.ndarray, s: np.ndarray, threshold: float, max_points: int, eps_rel: float = EPS_REL
+) -> tuple[int, float, int]:
     """Q of the GWS whose support function is sum_i s_i max(0, max_j u.w_ij).
 
     Parameters
@@ -413,6 +431,8 @@ def expand(w: np.ndarray, s: np.ndarray, threshold: float, max_points: int) -> t
     s : (n,) weights >= 0.
     threshold : force closure needs Q above this.
     max_points : cap on the points of the inner hull.
+    eps_rel : heights within eps_rel * scale count as "on the plane" (``EPS_REL``, or
+        ``RETRY_EPS_REL`` for the retry).
 
     Returns
     -------
@@ -422,7 +442,7 @@ def expand(w: np.ndarray, s: np.ndarray, threshold: float, max_points: int) -> t
     scale = _scale(w, s)
     if not scale > 0.0:
         return OPEN, 0.0, 0
-    eps = EPS_REL * scale
+    eps = eps_rel * scale
     fit = FIT_REL * scale
     pool, best = _pool(w, s)
     if best <= threshold:
@@ -435,6 +455,8 @@ def expand(w: np.ndarray, s: np.ndarray, threshold: float, max_points: int) -> t
         return FAILED, best, 0
     npts = 7
     counts = np.array([7, 0])  # facet slots used, free slots
+    stamp = 7  # of the visits in _horizon, one per step
+    repairs = 0
     u = np.empty(6)
     x = np.empty(6)
     while True:
@@ -449,17 +471,25 @@ def expand(w: np.ndarray, s: np.ndarray, threshold: float, max_points: int) -> t
             return OPEN, best, npts
         if h - d <= max(STOP_REL * h, eps):
             return DONE, best, npts
-        if npts == pts.shape[0]:
-            return FAILED, best, npts
-        if _known(pts, npts, x, eps) or not _height(hull[2], f, x) > eps:
-            return FAILED, best, npts  # no progress: the hull is wrong near f
-        pts[npts] = x
-        npts += 1
-        nv, nh = _horizon(hull, f, x, npts, eps)
+        if not _height(hull[2], f, x) > eps:
+            return FAILED, best, npts  # no progress: h and the height disagree beyond rounding
+        new = _find(pts, npts, x, eps)
+        if new < 0:
+            if npts == pts.shape[0]:
+                return FAILED, best, npts
+            pts[npts] = x
+            new = npts
+            npts += 1
+        else:  # a point of S above a facet: repair (module docstring)
+            repairs += 1
+            if repairs > MAX_REPAIRS:
+                return FAILED, best, npts
+        stamp += 1
+        nv, nh = _horizon(hull, f, pts[new], stamp, eps)
         cap = hull[0].shape[0]
         if counts[1] + cap - counts[0] < nh:
             if counts[0] + nh > MAX_FACETS:
                 return FAILED, best, npts
             hull = _grown(hull, max(2 * cap, counts[0] + nh))
-        if not _cone(hull, counts, nv, nh, npts - 1, pts, fit):
+        if not _cone(hull, counts, nv, nh, new, pts, fit):
             return FAILED, best, npts

@@ -37,6 +37,13 @@ SEARCH_MAX_CONTACTS = 6
 #: contacts with m <= 8), where it measured 1.1-3x faster than the hull and steadier; the hull
 #: is faster from 4 contacts or m = 12 on, and for the union at every size
 SEARCH_FIRST_PREFIXES = 16
+#: the values asked of ``_core``, as bits: Q_LRW (Minkowski sum), Q'_LRW (union)
+WANT_Q, WANT_Q_SUM = 1, 2
+#: how a case's values were found, as bits of ``_core``'s ``fallbacks``: the hull was retried at
+#: ``hull.RETRY_EPS_REL``; the Minkowski value, the union value came from the search after the
+#: hull failed (the search that gives small grasps' Minkowski values first is no fallback)
+RETRIED, SEARCHED_Q, SEARCHED_Q_SUM = 1, 2, 4
+VALUES = ("q_lrw", "q_lrw_sum")
 
 
 class QualityError(ValueError):
@@ -207,17 +214,37 @@ def _union_points(wrenches: Array, scales: Array) -> Array:
 
 
 @kernel
-def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points):
-    """Q_LRW, Q'_LRW, force closure and "unresolved" of every case (rows of weights (C, n), s_i >= 0).
+def _hull(w, s, threshold, max_points, fallbacks, c):
+    """``hull.expand``, retried once at ``hull.RETRY_EPS_REL`` when it fails (marking ``RETRIED``
+    in fallbacks[c]): the retry costs what the first try did, the search it spares up to
+    (2m)^(n-2) times more. max_points 0: FAILED at once (the search alone)."""
+    if max_points <= 0:
+        return hull.FAILED, 0.0
+    status, value, _ = hull.expand(w, s, threshold, max_points, hull.EPS_REL)
+    if status == hull.FAILED:
+        fallbacks[c] |= RETRIED
+        status, value, _ = hull.expand(w, s, threshold, max_points, hull.RETRY_EPS_REL)
+    return status, value
+
+
+@kernel
+def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points, wanted):
+    """Q_LRW, Q'_LRW, force closure, "unresolved" and the fallbacks used of every case (rows of
+    weights (C, n), s_i >= 0), for the values in ``wanted`` (bits ``WANT_Q``, ``WANT_Q_SUM``; a
+    value not asked for is NaN).
 
     Force closure (origin strictly inside) is the same set-wise condition for both models: the
     primitives of the contacts in the case span R^6 and min h > ``FORCE_CLOSURE_REL`` * scale, the
     scale being the largest weight times the largest primitive wrench norm. A case that is not
     force closure gets 0 for both values. The union values, and the Minkowski values where
     (2m)^(n-2) > ``SEARCH_FIRST_PREFIXES``, come from the expanding hull (``hull.py``, at most
-    ``max_points`` points; 0: not used) unless one of its checks fails; the facet-candidate
-    search gives the rest, for up to ``SEARCH_MAX_CONTACTS`` contacts. A case whose value
-    needed the search beyond that is unresolved (its values are left 0).
+    ``max_points`` points; 0: not used) unless one of its checks fails twice (``_hull``); the
+    facet-candidate search gives the rest, for up to ``SEARCH_MAX_CONTACTS`` contacts. A case
+    whose value needed the search beyond that is unresolved (its values are left 0).
+
+    Without ``WANT_Q`` the union decides force closure (its Q' > the same threshold) and the
+    Minkowski sum is not touched unless the union's hull fails. Q' >= Q / n, so the decisions
+    differ only where Q is within n times the threshold (1e-9 of the scale).
     """
     frames = frames_of(axes, tangents)
     forces = forces_of(frames, mu, m)
@@ -236,6 +263,8 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points)
     closed = np.zeros(ncase, np.bool_)
     threshold = np.zeros(ncase)
     unresolved = np.zeros(ncase, np.bool_)
+    fallbacks = np.zeros(ncase, np.int64)
+    union = np.zeros(ncase, np.int64)  # the union's hull: 0 to be tried, 1 done, 2 failed
     searched = []  # the cases the Minkowski value is still to be searched for
     # the hull for the Minkowski sum except where the search has few prefixes, (2m)^(n-2)
     hull_first = max_points > 0 and (2.0 * m) ** (n - 2) > SEARCH_FIRST_PREFIXES
@@ -246,8 +275,18 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points)
         for i in range(n):
             top = max(top, weights[c, i])
         threshold[c] = FORCE_CLOSURE_REL * top * largest
+        if not wanted & WANT_Q:  # Q' only: the union decides force closure (see above)
+            status, value = _hull(
+                _union_points(wrenches, weights[c]), np.ones(1), threshold[c], max_points, fallbacks, c
+            )
+            union[c] = 1 if status == hull.DONE else 2
+            if status == hull.DONE:
+                closed[c], q_sum[c] = True, value
+                continue
+            if status == hull.OPEN:
+                continue
         if hull_first:
-            status, value, _ = hull.expand(wrenches, weights[c], threshold[c], max_points)
+            status, value = _hull(wrenches, weights[c], threshold[c], max_points, fallbacks, c)
             if status == hull.DONE:
                 closed[c], q[c] = True, value
                 continue
@@ -265,30 +304,44 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points)
         _run_search(faces, search.MINKOWSKI, np.zeros((0, 6)), wrenches, weights[cases], best)
         for a in range(len(searched)):
             c = cases[a]
+            if hull_first:
+                fallbacks[c] |= SEARCHED_Q
             if best[a] > threshold[c]:
                 closed[c], q[c] = True, best[a]
     search_sum = np.zeros(ncase, np.bool_)  # the union values still to be searched
     for c in range(ncase):
-        if not closed[c]:
+        if not closed[c] or not wanted & WANT_Q_SUM or union[c] == 1:
             continue
         status, value = hull.FAILED, 0.0
-        if max_points > 0:  # the hull is the faster for the union at every size measured
-            status, value, _ = hull.expand(_union_points(wrenches, weights[c]), np.ones(1), 0.0, max_points)
+        if union[c] == 0:  # the hull is the faster for the union at every size measured
+            status, value = _hull(_union_points(wrenches, weights[c]), np.ones(1), 0.0, max_points, fallbacks, c)
         if status == hull.DONE:
             q_sum[c] = value
         elif n > SEARCH_MAX_CONTACTS:
-            unresolved[c], closed[c], q[c] = True, False, 0.0
+            unresolved[c], closed[c], q[c], q_sum[c] = True, False, 0.0, 0.0
         else:
             search_sum[c] = True
     if search_sum.any():
-        union = union_faces(maps, forces, frames, wrenches)  # the tests do not depend on the scales
+        lifted = union_faces(maps, forces, frames, wrenches)  # the tests do not depend on the scales
         for c in range(ncase):
             if search_sum[c]:
-                q_sum[c] = _union_case(union, wrenches, weights[c])
-    return q, q_sum, closed, unresolved
+                fallbacks[c] |= SEARCHED_Q_SUM
+                q_sum[c] = _union_case(lifted, wrenches, weights[c])
+    if not wanted & WANT_Q:
+        q[:] = np.nan
+    if not wanted & WANT_Q_SUM:
+        q_sum[:] = np.nan
+    return q, q_sum, closed, unresolved, fallbacks
 
 
 # ---------------------------------------------------------------------------- entry point
+
+
+def wanted_bits(values: tuple[str, ...] | list[str]) -> int:
+    """The ``_core`` bits for a non-empty selection of ``VALUES``; ValueError otherwise."""
+    if isinstance(values, str) or not values or any(v not in VALUES for v in values):
+        raise ValueError(f"values: expected a non-empty selection of {', '.join(VALUES)}, got {values!r}")
+    return (WANT_Q if "q_lrw" in values else 0) | (WANT_Q_SUM if "q_lrw_sum" in values else 0)
 
 
 def grasp_quality(
@@ -301,6 +354,7 @@ def grasp_quality(
     magnitudes: Array | None = None,
     tangents: Array | None = None,
     method: str = "hull",
+    values: tuple[str, ...] = VALUES,
 ) -> GraspQuality:
     """Q_LRW and Q'_LRW for case A (unit primitives) and, if ``magnitudes`` is given, case B.
 
@@ -316,6 +370,9 @@ def grasp_quality(
     tangents : (n, 3) or None; e2 before orthogonalisation, NaN rows use the default rule.
     method : "hull" (the expanding hull, with the search where its checks fail) or "search" (the
         facet-candidate search only; an independent exact method, for cross-checks).
+    values : which of "q_lrw", "q_lrw_sum" to compute (default both); one not asked for is NaN.
+        ("q_lrw_sum",) alone decides force closure on the union and never builds the Minkowski
+        sum unless the union's hull fails (then it does as the full call, ``_core``).
 
     Returns
     -------
@@ -328,15 +385,16 @@ def grasp_quality(
     """
     if method not in ("hull", "search"):
         raise ValueError(f"method: expected 'hull' or 'search', got {method!r}")
+    wanted = wanted_bits(values)
     points = as_rows(positions, -1)
     n = points.shape[0]
     ref = np.zeros(3) if reference is None else np.asarray(reference, dtype=np.float64).reshape(3)
     weights = np.ones((1 if magnitudes is None else 2, n))  # case A, and case B
     if magnitudes is not None:
         weights[1] = np.asarray(magnitudes, dtype=np.float64).reshape(n)
-    q, q_sum, closed, unresolved = _core(
+    q, q_sum, closed, unresolved, _ = _core(
         points, as_rows(axes, n), as_rows(tangents, n), float(mu), int(m), float(rho), np.ascontiguousarray(ref),
-        weights, hull.MAX_POINTS if method == "hull" else 0,
+        weights, hull.MAX_POINTS if method == "hull" else 0, wanted,
     )  # fmt: skip
     if unresolved.any():
         what = "the expanding hull failed for this grasp and the" if method == "hull" else "the"
