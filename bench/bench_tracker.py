@@ -62,7 +62,7 @@ def bench_service(seconds: float = 5.0) -> None:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     devnull = subprocess.DEVNULL
     router = subprocess.Popen(
-        [sys.executable, "-m", "common.router", "--listen", endpoint],
+        [sys.executable, "-m", "common.router", "--listen", endpoint, "--no-auth"],
         cwd=ROOT,
         env=env,
         stdout=devnull,

@@ -19,6 +19,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "world": ("services.world.__main__", "the simulated world: device simulators on ptys"),
     "up": ("services.world.up", "run a whole simulated rig and the paper's experiment"),
     "calibrate": ("services.calibrate.__main__", "bring-up checks: force sign, tare, sensor mounts, tracker"),
+    "record": ("services.recorder.record", "record a rig's streams to an MCAP file (JSON, Foxglove-ready)"),
+    "replay": ("services.recorder.replay", "republish an MCAP recording with its original timing"),
+    "ros2": ("services.ros2.__main__", "bridge to ROS 2 over rmw_zenoh: topics out, ROS inputs in (--in)"),
 }
 
 

@@ -18,9 +18,10 @@ from typing import Any, TypeVar
 
 import zenoh
 
-from common.keys import Keys, check_rig
+from common.keys import Keys
 from common.messages import ENCODING, VERSION, Message, pack
 from common.session import ZenohOptions, add_zenoh_args, open_session, zenoh_options
+from common.settings import rig_name
 
 log = logging.getLogger(__name__)
 
@@ -305,7 +306,7 @@ class Service:
 # command-line plumbing ------------------------------------------------------------------
 def add_common_args(parser: argparse.ArgumentParser) -> None:
     """``--rig``, ``--log-level`` and the Zenoh flags."""
-    parser.add_argument("--rig", default=os.environ.get("GRASPQ_RIG", "default"), help="rig name (GRASPQ_RIG)")
+    parser.add_argument("--rig", help="rig name (GRASPQ_RIG; default default)")
     parser.add_argument("--log-level", default=os.environ.get("GRASPQ_LOG_LEVEL", "INFO"))
     add_zenoh_args(parser)
 
@@ -315,7 +316,7 @@ def common_config(args: argparse.Namespace) -> dict[str, Any]:
     level = str(args.log_level).upper()
     if level not in ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"):
         raise ValueError(f"--log-level: {args.log_level!r} is not a logging level")
-    return {"rig": check_rig(args.rig), "zenoh": zenoh_options(args), "log_level": level}
+    return {"rig": rig_name(args.rig), "zenoh": zenoh_options(args), "log_level": level}
 
 
 def setup_logging(level: str) -> None:

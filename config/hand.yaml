@@ -29,7 +29,9 @@ max_speed: 2.0
 # Fingertip sensor (OptoForce dome centre and axes) relative to the distal link
 # (link_3.0 / 7.0 / 11.0 / 15.0: origin on the last joint, +z out along the phalanx).
 # Defaults: the URDF tip frame (0.0267 m, thumb 0.0423 m), sensor axes = link axes.
-# Placeholders: measure your adapter and sensor (OptoForce Z+ points out of the dome).
+# Placeholders. The contacts are computed with the quality config's `contact.mounts` and
+# `contact.dome_radius` (config/quality.yaml), the one place `graspq calibrate mounts` measures
+# and writes (docs/hardware.md, with the ARQ-CRISP adapter build as an example); keep these equal.
 mounts:
   index:  {xyz: [0.0, 0.0, 0.0267], rpy: [0.0, 0.0, 0.0]}
   middle: {xyz: [0.0, 0.0, 0.0267], rpy: [0.0, 0.0, 0.0]}

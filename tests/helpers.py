@@ -110,11 +110,16 @@ class Proc:
         self._log.close()
 
 
-def start_router(port: int | None = None) -> tuple[Proc, str]:
-    """A ``graspq router`` on a free loopback port; returns the process and its endpoint."""
+def start_router(port: int | None = None, args: tuple[str, ...] = ("--no-auth",)) -> tuple[Proc, str]:
+    """A ``graspq router`` on a free loopback port; returns the process and its endpoint.
+
+    The router is open (``--no-auth``: no login, no access control) unless ``args`` say
+    otherwise, so a test about one service needs no credentials; tests/test_security.py passes
+    ``("--secrets", DIR, "--rig", RIG)`` to test the secure default itself.
+    """
     port = port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    proc = Proc("-m", "common.router", "--listen", endpoint)
+    proc = Proc("-m", "common.router", "--listen", endpoint, *args)
     try:
         wait_for(lambda: port_open(port) or proc.popen.poll() is not None, timeout=15)
     except TimeoutError:

@@ -54,7 +54,9 @@ class AllegroSimulator:
     reports at the periods set by 0x81, applies torque frames while servo is on, and keeps the
     joints inside their mechanical stops. Fault injection: :attr:`silent` (sends nothing but
     still obeys frames, like a hand whose transmitter died), :attr:`drop_rate`, :meth:`drop_next`,
-    :meth:`inject`, :meth:`heat`.
+    :meth:`drop_frames`, :meth:`reorder_next`, :meth:`inject`, :meth:`heat`. :attr:`sent_sets`
+    keeps the raw counts (16,) of the last ``record_sets`` position sets streamed (dropped frames
+    included), so a test can check that each set a driver returns is one the hand sent.
     """
 
     def __init__(
@@ -69,6 +71,7 @@ class AllegroSimulator:
         fw_version: int = 0x0406,
         q0: np.ndarray | None = None,
         seed: int = 0,
+        record_sets: int = 0,
     ) -> None:
         if not 0 <= device_id <= 3:
             raise ValueError(f"device_id must be 0..3, got {device_id}")
@@ -94,6 +97,9 @@ class AllegroSimulator:
         self.silent = False
         self.drop_rate = 0.0
         self._drop_next = 0
+        self._drop_plan: collections.deque[bool] = collections.deque()
+        self._reorder_next = 0
+        self.sent_sets: collections.deque[tuple[int, ...]] = collections.deque(maxlen=record_sets)
         self._rng = random.Random(seed)
         self.counts: collections.Counter[str] = collections.Counter()
         self.torque_log: collections.deque[tuple[int, tuple[int, ...]]] = collections.deque(maxlen=64)
@@ -194,6 +200,18 @@ class AllegroSimulator:
         with self._lock:
             self._drop_next += n
 
+    def drop_frames(self, plan: list[bool]) -> None:
+        """Drop the next streamed position frames where ``plan`` is True (one entry per frame)."""
+        with self._lock:
+            self._drop_plan.extend(plan)
+
+    def reorder_next(self, n: int) -> None:
+        """Stream the next ``n`` position sets with their 4 frames in a shuffled order (never 0-3).
+
+        One sender's frames never change order on CAN; this is for checking a driver anyway."""
+        with self._lock:
+            self._reorder_next += n
+
     def heat(self, joint: int, celsius: float) -> None:
         """Raise one joint's temperature by ``celsius`` (to trigger the throttle/fault bits)."""
         with self._lock:
@@ -292,11 +310,21 @@ class AllegroSimulator:
         d = self.device_id
         if kind == 0:
             raw = self._raw_positions()
-            for f in range(4):
+            self.sent_sets.append(tuple(int(v) for v in raw))
+            order = [0, 1, 2, 3]
+            with self._lock:
+                if self._reorder_next > 0:
+                    self._reorder_next -= 1
+                    while order == [0, 1, 2, 3]:
+                        self._rng.shuffle(order)
+            for f in order:
                 with self._lock:
-                    drop = self._drop_next > 0
-                    if drop:
-                        self._drop_next -= 1
+                    if self._drop_plan:
+                        drop = self._drop_plan.popleft()
+                    else:
+                        drop = self._drop_next > 0
+                        if drop:
+                            self._drop_next -= 1
                 if drop or (self.drop_rate > 0 and self._rng.random() < self.drop_rate):
                     self.counts["dropped"] += 1
                     continue
@@ -378,6 +406,12 @@ class SlcanSimulator:
         self.sim.start()
         return self
 
+    def garble(self, line: bytes = b"t\r") -> None:
+        """Write a malformed slcan line to the host, as a noisy serial link would (the default makes
+        python-can's parser raise ``ValueError: invalid literal for int() with base 16: '\\r'``)."""
+        self.device._reply(line)  # the device's locked writer keeps the line between whole frames
+        self.sim.counts["garbled_lines"] += 1
+
     def close(self) -> None:
         if self._closed:
             return
@@ -404,6 +438,8 @@ def _serve_slcan(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
     with SlcanSimulator(device_id=args.device_id, left=args.left, serial=args.serial) as hand:
+        # SIGUSR1: one garbled slcan line, for fault tests on a separate process
+        signal.signal(signal.SIGUSR1, lambda signum, frame: hand.garble())
         hand.sim.drop_rate = args.drop_rate
         sys.stdout.write(hand.path + "\n")
         sys.stdout.flush()

@@ -7,7 +7,8 @@ import os
 import sys
 
 from common.service import add_common_args, common_config, parse_or_exit, run
-from services.tracker.service import TrackerConfig, config_from_file, fields_from_mapping
+from common.settings import file_path, load_yaml
+from services.tracker.service import TrackerConfig, fields_from_mapping
 from services.tracker.service import main as run_service
 
 
@@ -42,9 +43,9 @@ def _int(value: str, flag: str) -> int:
 def build_config(args: argparse.Namespace) -> TrackerConfig:
     """Flags over environment over file over defaults; ValueError names the bad field."""
     settings: dict[str, object] = {}
-    path = args.config or os.environ.get("GRASPQ_TRACKER_CONFIG")
+    path, source = file_path(args.config, "GRASPQ_TRACKER_CONFIG")
     if path:
-        settings.update(config_from_file(path))
+        settings.update(fields_from_mapping(load_yaml(path, source, section="tracker")))
     if os.environ.get("GRASPQ_TRACKER_PORT"):
         settings["port"] = os.environ["GRASPQ_TRACKER_PORT"]
     flags: dict[str, object] = {}

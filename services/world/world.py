@@ -117,6 +117,12 @@ class World:
         self.hand.set_external_torque(tau)
         loads: dict[str | int, list[float]] = {finger: [0.0, 0.0, 0.0] for finger in FINGERS}
         for contact in self.physics.contacts():
+            # The simulated fingertip is a whole sphere, but a real OptoForce senses only through
+            # its dome: a load pushing into the back half (the nail side of the distal link) does
+            # not reach the sensor, so the DAQ reads nothing for it (and the tactile sign check
+            # never mistakes a touch from behind for a sensor mounted with the wrong sign).
+            if contact.force_sensor[2] <= 0.0:
+                continue
             # The DAQ measures the force on the sensor, the reaction to the force on the object
             # (a press reads Fz < 0, as the real DAQ reports it); the tactile driver's sign undoes it.
             loads[contact.finger] = [-float(x) for x in contact.force_sensor]
