@@ -236,7 +236,45 @@ def _case(value: Any, name: str) -> dict[str, Any]:
             raise MessageError(f"{name}: field names must be text")
         if not isinstance(item, bool):
             number(item, f"{name}.{key}")
+    for key in ("q_lrw", "q_lrw_sum"):  # the band's guaranteed lower bound is never above the value
+        low = value.get(f"{key}_lo")
+        if low is not None and not 0.0 <= low <= value[key]:
+            raise MessageError(f"{name}.{key}_lo: expected a number from 0 to {key}, got {low!r}")
     return value
+
+
+MC_STATS = ("n", "mean", "std", "q05", "p_fc", "p_fc_low", "p_fc_high")
+
+
+def _mc(value: Any) -> None:
+    """The Monte Carlo block: ``unit`` (and ``measured``, a map or null) of ``q_lrw`` and
+    ``q_lrw_sum`` maps of MC_STATS numbers (plus ``sigma``), 0 <= p_fc_low <= p_fc <= p_fc_high <= 1;
+    ``n``, ``seq`` integers and ``age``, ``stamp``, ``compute_time`` numbers where given."""
+    if not isinstance(value, dict):
+        raise MessageError(f"mc: expected a map, got {type(value).__name__}")
+    for name in ("n", "seq"):
+        if name in value:
+            integer(value[name], f"mc.{name}")
+    for name in ("age", "stamp", "compute_time"):
+        if value.get(name) is not None:
+            number(value[name], f"mc.{name}")
+    for case in ("unit", "measured"):
+        block = required_in(value, "unit", "mc") if case == "unit" else value.get(case)
+        if block is None:
+            continue
+        if not isinstance(block, dict):
+            raise MessageError(f"mc.{case}: expected a map of q_lrw, q_lrw_sum")
+        for model in ("q_lrw", "q_lrw_sum"):
+            where = f"mc.{case}.{model}"
+            stats = required_in(block, model, f"mc.{case}")
+            if not isinstance(stats, dict):
+                raise MessageError(f"{where}: expected a map of {', '.join(MC_STATS)}")
+            for key in MC_STATS:
+                number(required_in(stats, key, where), f"{where}.{key}")
+            for key, item in stats.items():
+                number(item, f"{where}.{key}")
+            if not 0.0 <= stats["p_fc_low"] <= stats["p_fc"] <= stats["p_fc_high"] <= 1.0:
+                raise MessageError(f"{where}: expected 0 <= p_fc_low <= p_fc <= p_fc_high <= 1")
 
 
 def required_in(obj: Mapping[str, Any], name: str, where: str) -> Any:
@@ -314,4 +352,6 @@ class Metrics(Message):
         for name in ("compute_time", "sigma_min", "isotropy"):
             if data.get(name) is not None:
                 number(data[name], name)
+        if data.get("mc") is not None:
+            _mc(data["mc"])
         return cls(stamp, seq, data)

@@ -3,6 +3,23 @@ mu: 0.5            # friction coefficient (paper: plastic 0.3, carton 0.4, Styro
 edges: 6           # friction pyramid edges
 rho: 1.0           # torque scale, 1/m
 measures: []       # extra measures on every set: sigma_min, isotropy; volume (seconds a set) only with max_rate <= 0.2
+# The error model of the uncertainty band (docs/quality.md, "Uncertainty"): every error an RMS,
+# its bound k times that. Changeable at run time: quality/params {"uncertainty": {"gain": 0.03}}.
+uncertainty:
+  force_noise: 0.02            # N per axis (the simulated rig's OptoForce noise; measure yours with the tare's noise per finger)
+  gain: 0.05                   # relative gain error per sensor
+  dome: 0.002                  # m: contact position on the dome
+  kinematics: 0.001            # m: fingertip position from the forward kinematics
+  direction_deg: 3.0           # deg: force direction
+  tracker_position: 0.0008     # m: Fastrak, 0.8 mm RMS
+  tracker_orientation_deg: 0.15  # deg: Fastrak, 0.15 deg RMS
+  reference: 0.0               # m: the torque reference point (a fixed point of the object frame: 0)
+  dmu: 0.05                    # mu +- dmu
+  k: 3.0                       # bounds (q_lo) are k x RMS; the Monte Carlo draws are clipped to them
+  rate: 20.0                   # Hz: Monte Carlo blocks, off the metrics path (0: none)
+  samples: 59                  # perturbed grasps a block (59: the minimum is a 95 % lower bound on the 5 % quantile)
+  window: 1.0                  # s the same perturbations are reused (the band does not flicker)
+  enabled: true
 max_age: 0.05      # s: joints and pose this close to the force stamp are fresh
 max_hold: 0.15     # s: a late stream's newest sample is held this long (listed in the metrics' `held`), then it is stale
 max_future: 0.5    # s a stamp may be ahead of this machine's clock (else dropped as future_<stream>)

@@ -472,7 +472,8 @@ def test_params_that_cannot_be_served_are_refused(router: str, quality: Proc) ->
             return status if status["counters"]["dropped"].get("refused_params", 0) >= 3 else None
 
         status = wait_for(refused, timeout=10)
-        assert c.params() == {"mu": MU, "edges": 6, "rho": 1.0, "measures": []}
+        params = {k: v for k, v in c.params().items() if k != "uncertainty"}
+        assert params == {"mu": MU, "edges": 6, "rho": 1.0, "measures": []}
     assert status["params"]["measures"] == [] and status["state"] != "error"
 
 
@@ -529,7 +530,8 @@ def test_run_time_params_survive_a_restart(router: str, tmp_path: Path) -> None:
     assert saved["params"]["mu"] == 0.3 and saved["params"]["edges"] == 8
     assert [p.name for p in state.parent.iterdir()] == [state.name]  # no temporary file left
     with run_quality(router, tmp_path) as proc, Client(RIG, [router]) as c:
-        assert params_when_up(c) == {"mu": 0.3, "edges": 8, "rho": 1.0, "measures": []}
+        params = {k: v for k, v in params_when_up(c).items() if k != "uncertainty"}
+        assert params == {"mu": 0.3, "edges": 8, "rho": 1.0, "measures": []}
         assert c.status("quality")["params_source"] == f"state file {state}"
         assert "resumed the run-time params" in proc.output()
     state.write_text("{not json")  # a file this service did not write: named, and the config's used

@@ -13,6 +13,7 @@ from common.kinematics import HandModel, mounts_from_config
 from services.quality.contacts import ContactModel, pose_matrix
 from services.quality.params import QualityParams
 from services.quality.service import QualityConfig
+from services.quality.state import default_state_file
 
 SMOOTHING = ("none", "mean", "median")
 
@@ -57,9 +58,23 @@ def transform_of(entry: Any, name: str) -> np.ndarray:
     return pose_matrix(p, q)
 
 
+def state_file_of(data: dict[str, Any], rig: str) -> Path | None:
+    """``state_file``: absent gives the default under the state directory, "" or null none."""
+    if "state_file" not in data:
+        return default_state_file(rig)
+    value = data["state_file"]
+    if value is None or value == "":
+        return None
+    if not isinstance(value, str):
+        raise ValueError(f"state_file: expected a path, got {value!r}")
+    return Path(value).expanduser()
+
+
 def build_config(data: dict[str, Any], common: dict[str, Any]) -> QualityConfig:
     """A QualityConfig from merged settings (file values overridden by flags)."""
-    params = QualityParams().updated({k: data[k] for k in ("mu", "edges", "rho", "measures") if k in data})
+    params = QualityParams().updated(
+        {k: data[k] for k in ("mu", "edges", "rho", "measures", "uncertainty") if k in data and data[k] is not None}
+    )
     contact_data = data.get("contact", {}) or {}
     if not isinstance(contact_data, dict):
         raise ValueError("contact: expected a mapping")
@@ -69,7 +84,7 @@ def build_config(data: dict[str, Any], common: dict[str, Any]) -> QualityConfig:
     contact = ContactModel(
         hand=HandModel.right() if side == "right" else HandModel.left(),
         mounts=mounts_from_config(contact_data.get("mounts", {}) or {}),
-        dome_radius=_number(contact_data, "dome_radius", 0.012, 0.0, "contact."),
+        dome_radius=_number(contact_data, "dome_radius", 0.010, 0.0, "contact."),  # OMD-20 (docs/hardware.md)
         threshold=_number(contact_data, "threshold", 0.2, 0.0, "contact."),
         max_angle=math.radians(_number(contact_data, "max_angle_deg", 75.0, 0.0, "contact.")),
         palm_in_tracker=transform_of(contact_data.get("palm_in_tracker", {}), "contact.palm_in_tracker"),
@@ -90,7 +105,9 @@ def build_config(data: dict[str, Any], common: dict[str, Any]) -> QualityConfig:
         raise ValueError("reference: expected [x, y, z] in metres") from None
     if len(ref) != 3 or not all(math.isfinite(x) for x in ref):
         raise ValueError("reference: expected [x, y, z] in metres")
-    max_rate = _number(data, "max_rate", 100.0, 0.1)
+    max_rate = min(_number(data, "max_rate", 100.0, 0.1), 10000.0)
+    params.check_servable(max_rate)
+    max_age = _number(data, "max_age", 0.05, 0.0)
     queue = data.get("queue", 4)
     if isinstance(queue, bool) or not isinstance(queue, int) or not 1 <= queue <= 1000:
         raise ValueError(f"queue: expected an integer from 1 to 1000, got {queue!r}")
@@ -101,8 +118,12 @@ def build_config(data: dict[str, Any], common: dict[str, Any]) -> QualityConfig:
         **common,
         params=params,
         contact=contact,
-        max_age=_number(data, "max_age", 0.05, 0.0),
-        max_rate=min(max_rate, 10000.0),
+        max_age=max_age,
+        max_hold=max(max_age, _number(data, "max_hold", 0.15, 0.0)),
+        max_future=_number(data, "max_future", 0.5, 0.0),
+        max_past=_number(data, "max_past", 30.0, 0.0),
+        state_file=state_file_of(data, common.get("rig", "default")),
+        max_rate=max_rate,
         queue=queue,
         history=history,
         smoothing=smoothing,
@@ -111,4 +132,6 @@ def build_config(data: dict[str, Any], common: dict[str, Any]) -> QualityConfig:
         hand_pose_key=hand_receiver.get("key"),
         palm_in_hand_receiver=transform_of(hand_receiver.get("palm_in_receiver", {}), "hand_receiver.palm_in_receiver"),
         max_request=int(_number(data, "max_request", 65536, 1)),
+        max_sample=int(_number(data, "max_sample", 8192, 64)),
+        max_params=int(_number(data, "max_params", 4096, 64)),
     )

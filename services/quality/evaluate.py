@@ -2,9 +2,12 @@
 
 Input: {"mu": float >= 0, "edges": int >= 3, "rho": float > 0 (default 1), "reference": [x, y, z]
 (default origin), "contacts": [{"position": [..], "force": [..]?, "normal": [..]?,
-"tangent": [..]?}, ...], "measures": ["sigma_min", "volume", "isotropy"]?}, metres and newtons.
+"tangent": [..]?}, ...], "measures": ["sigma_min", "volume", "isotropy"]?, "uncertainty": {error
+model}?}, metres and newtons.
 Output: {"unit": case, "measured": case or None} with case = {"q_lrw", "q_lrw_sum", "force_closure",
-"force_closure_sum"} (+ "volume", "volume_sum" on request) and "sigma_min", "isotropy" on request.
+"force_closure_sum"} (+ "volume", "volume_sum" on request; + "q_lrw_lo", "q_lrw_sum_lo" with an
+error model) and "sigma_min", "isotropy" on request; "mc" (the Monte Carlo block, uncertainty.py)
+with an error model.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ MAX_EDGES = 64
 #: the ``volume`` measure runs Qhull on the (edges + 1)^contacts Minkowski points (4 contacts,
 #: m = 8: 6,561 points, about 5 s a case); beyond this a request would take minutes or more
 MAX_VOLUME_POINTS = 20_000
-_TOP_KEYS = {"mu", "edges", "rho", "reference", "contacts", "measures"}
+_TOP_KEYS = {"mu", "edges", "rho", "reference", "contacts", "measures", "uncertainty"}
 _CONTACT_KEYS = {"position", "force", "normal", "tangent"}
 
 
@@ -70,7 +73,9 @@ def parse_measures(value: Any, field: str = "measures") -> list[str]:
 def evaluate(grasp: dict[str, Any], measures: list[str] | None = None) -> dict[str, Any]:
     """Q_LRW and Q'_LRW of a grasp description for both magnitude cases.
 
-    ``measures`` adds to the grasp's own "measures" list. Raises GraspInputError on bad input.
+    ``measures`` adds to the grasp's own "measures" list. An "uncertainty" map (the error model,
+    any of its fields; ``{}`` for the defaults) adds the band: ``q_lrw_lo``, ``q_lrw_sum_lo`` to
+    each case and the ``mc`` block. Raises GraspInputError on bad input.
     """
     if not isinstance(grasp, dict):
         raise GraspInputError("grasp", "expected a JSON object")
@@ -91,6 +96,16 @@ def evaluate(grasp: dict[str, Any], measures: list[str] | None = None) -> dict[s
     wanted = parse_measures(grasp.get("measures", []))
     if measures:
         wanted = list(dict.fromkeys([*wanted, *parse_measures(measures, "--measures")]))
+
+    model = None
+    if "uncertainty" in grasp:
+        from .uncertainty import model_of
+
+        try:
+            model = model_of(grasp["uncertainty"])
+        except ValueError as exc:
+            where, _, problem = str(exc).partition(": ")
+            raise GraspInputError(where, problem) from None
 
     contacts = grasp["contacts"]
     if not isinstance(contacts, list) or not contacts:
@@ -172,6 +187,12 @@ def evaluate(grasp: dict[str, Any], measures: list[str] | None = None) -> dict[s
         if out["measured"] is not None:
             scaled = unit[has_force] * mags[has_force, None, None]
             out["measured"]["volume"], out["measured"]["volume_sum"] = gws_volumes(scaled)
+    if model is not None and model.enabled:
+        from .uncertainty import Draws, Grasp, band, with_lower_bounds
+
+        g = Grasp(pos_arr, axes_arr, mags if measured_wanted else None, mu, edges, rho, reference, tangents=tang_arr)
+        with_lower_bounds(out, g, model)
+        out["mc"] = band(g, model, Draws(0).get(model.samples, len(contacts), 1, model.window))
     if "sigma_min" in wanted or "isotropy" in wanted:
         from .measures import isotropy, sigma_min
 

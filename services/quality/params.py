@@ -8,6 +8,7 @@ from typing import Any
 
 from common.messages import FINGERS
 from services.quality.evaluate import MAX_VOLUME_POINTS
+from services.quality.uncertainty import ErrorModel
 
 KNOWN_MEASURES = ("sigma_min", "volume", "isotropy")
 #: Hz: the volume measure takes seconds a set (Qhull over (edges + 1)^contacts points; measured in
@@ -22,12 +23,14 @@ class Unservable(ValueError):
 
 @dataclass(frozen=True)
 class QualityParams:
-    """Friction coefficient, pyramid edges, torque scale rho (1/m) and extra measures."""
+    """Friction coefficient, pyramid edges, torque scale rho (1/m), extra measures and the error
+    model of the uncertainty band (``uncertainty``, services/quality/uncertainty.py)."""
 
     mu: float = 0.5
     edges: int = 6
     rho: float = 1.0
     measures: tuple[str, ...] = field(default_factory=tuple)
+    uncertainty: ErrorModel = field(default_factory=ErrorModel)
 
     def to_map(self) -> dict[str, Any]:
         out = asdict(self)
@@ -38,9 +41,10 @@ class QualityParams:
         """A copy with ``changes`` applied; ValueError names the bad field."""
         if not isinstance(changes, dict):
             raise ValueError('params: expected a map such as {"mu": 0.4}')
-        unknown = set(changes) - {"mu", "edges", "rho", "measures"}
+        unknown = set(changes) - {"mu", "edges", "rho", "measures", "uncertainty"}
         if unknown:
-            raise ValueError(f"params: unknown field {sorted(unknown)[0]!r} (known: mu, edges, rho, measures)")
+            known = "mu, edges, rho, measures, uncertainty"
+            raise ValueError(f"params: unknown field {sorted(unknown)[0]!r} (known: {known})")
         mu = changes.get("mu", self.mu)
         edges = changes.get("edges", self.edges)
         rho = changes.get("rho", self.rho)
@@ -55,7 +59,8 @@ class QualityParams:
             measures = [m for m in measures.split(",") if m]
         if not isinstance(measures, list | tuple) or any(m not in KNOWN_MEASURES for m in measures):
             raise ValueError(f"measures: expected a list from {KNOWN_MEASURES}, got {measures!r}")
-        return QualityParams(float(mu), int(edges), float(rho), tuple(measures))
+        uncertainty = self.uncertainty.updated(changes.get("uncertainty", {}))  # a partial map changes those fields
+        return QualityParams(float(mu), int(edges), float(rho), tuple(measures), uncertainty)
 
     def check_servable(self, max_rate: float, contacts: int = len(FINGERS)) -> None:
         """Unservable (naming the field) when these params would fail every set with ``contacts``

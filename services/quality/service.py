@@ -23,6 +23,7 @@ from services.quality.history import MetricsRing, parse_history_parameters
 from services.quality.params import QualityParams, Unservable
 from services.quality.score import score
 from services.quality.state import load_params, save_params
+from services.quality.uncertainty import Decimated, Grasp, with_lower_bounds
 from services.quality.warm_up import warm_up
 
 STREAMS = ("joints", "forces", "pose")
@@ -164,6 +165,7 @@ class QualityPipeline:
         self._seq = 0
         self._next_time = 0.0
         self._metrics_pub: zenoh.Publisher | None = None
+        self.band = Decimated(self._band_failed)  # the Monte Carlo block, on a thread of its own
 
     # inputs: taken from their channels by the worker (``_drain``), so they only decode and store
     def subscribe(self, session: zenoh.Session) -> None:
@@ -486,6 +488,7 @@ class QualityPipeline:
         params = self.params
         result = score(found, params, self.config.reference)
         self._seq += 1
+        block = self._band(found, params, result, forces.stamp, pose, palm)
         metrics: dict[str, Any] = {
             "v": 1,
             "stamp": forces.stamp,
@@ -499,7 +502,45 @@ class QualityPipeline:
             "held": [name for name, age in ages.items() if age > self.config.max_age],
             "compute_time": time.perf_counter() - started,
         }
+        if block is not None:
+            metrics["mc"] = block
         return metrics
+
+    def _band(
+        self, found: list[Contact], params: QualityParams, result: dict[str, Any], stamp: float,
+        pose: np.ndarray, palm: np.ndarray | None,
+    ) -> dict[str, Any] | None:  # fmt: skip
+        """Add q_lrw_lo and q_lrw_sum_lo to each case of ``result``, hand this set to the Monte
+        Carlo thread and return its newest block (None: none yet, or older than a few blocks)."""
+        model = params.uncertainty
+        if not model.enabled:
+            return None
+        grasp = None
+        if found:
+            forces = np.array([c.force for c in found])
+            receivers = None
+            if palm is not None:  # a hand receiver's errors move the hand about that receiver too
+                from services.quality.contacts import invert, object_from_palm
+
+                hand = object_from_palm(self.config.contact, pose, palm) @ invert(self.config.palm_in_hand_receiver)
+                receivers = np.array([[0.0, 0.0, 0.0], hand[:3, 3]])
+            grasp = Grasp(
+                np.array([c.position for c in found]), forces, np.linalg.norm(forces, axis=1), params.mu,
+                params.edges, params.rho, np.asarray(self.config.reference, dtype=np.float64),
+                dome_radius=self.config.contact.dome_radius, receivers=receivers,
+                slots=np.array([FINGERS.index(c.finger) for c in found]),
+            )  # fmt: skip
+            with_lower_bounds(result, grasp, model)
+        else:
+            for case in ("unit", "measured"):
+                if result.get(case) is not None:
+                    result[case].update(q_lrw_lo=0.0, q_lrw_sum_lo=0.0)
+        self.band.submit(grasp, model, self._seq, stamp)
+        max_age = max(1.0, 5.0 / model.rate) if model.rate > 0 else 0.0
+        return self.band.latest(time.time(), max_age)
+
+    def _band_failed(self, exc: BaseException) -> None:
+        self.svc.counters.drop("band_error", f"{type(exc).__name__}: {exc}"[:200], self.svc.log)
 
     def _map_of(self, params: QualityParams) -> dict[str, Any]:
         """params.to_map(), made again only when the params change (asdict took 0.05 ms a set)."""
@@ -514,11 +555,13 @@ class QualityPipeline:
         self._metrics_pub = self.svc.publisher(self.svc.keys.metrics)
         self._worker = threading.Thread(target=self._work, name="quality-worker", daemon=True)
         self._worker.start()
+        self.band.start(self.svc.stop)
         while not self.svc.wait(WATCH_PERIOD):
             self._watch()
         if self._forces_sub is not None:
             self._forces_sub.undeclare()  # closes the channel, which ends the worker's recv()
         self._worker.join(10.0)
+        self.band.join(10.0)
         if self._failure is not None:
             raise self._failure
 
