@@ -146,6 +146,14 @@ def query_map(session: zenoh.Session, key: str, timeout: float = 5.0) -> list[di
 
 def service_status(endpoint: str, rig: str, service: str, timeout: float = 15.0) -> dict[str, Any]:
     """Wait until ``service`` answers its status query; return the reply."""
+    key = f"graspq/{rig}/{service}/status"
+
+    def ask(session: zenoh.Session) -> list[dict[str, Any]]:
+        try:
+            return query_map(session, key, timeout=1.0)
+        except RuntimeError:  # a Zenoh timeout reply from a service still starting on a busy host
+            return []
+
     with client(endpoint) as session:
-        replies = wait_for(lambda: query_map(session, f"graspq/{rig}/{service}/status", timeout=1.0), timeout)
+        replies = wait_for(lambda: ask(session), timeout)
         return dict(replies[0])

@@ -74,14 +74,14 @@ def parse_scene(payload: bytes, encoding: str, scenario: Scenario) -> tuple[str 
     ``{"object": null}`` to empty the hand."""
     try:
         data = unpack_map(payload) if encoding.startswith("application/msgpack") else json.loads(payload)
-    except (MessageError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"scene: not a msgpack or JSON map ({exc})") from None
+    except (MessageError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise ValueError(f"scene: not a msgpack or JSON map ({type(exc).__name__})") from None
     if not isinstance(data, dict) or "object" not in data:
         raise ValueError("scene: expected {object, position, orientation}")
     name = data["object"]
     if name is None:
         return None, None
-    if name not in scenario.objects:
+    if not isinstance(name, str) or name not in scenario.objects:
         raise ValueError(f"scene.object: {name!r} is not one of {sorted(scenario.objects)}")
     return name, transform_of(data, "scene")
 
@@ -207,7 +207,7 @@ def main(config: WorldConfig) -> int:
 
             for sig in (signal.SIGUSR1, signal.SIGUSR2):
                 signal.signal(sig, on_fault)
-            svc.declare(svc.session.declare_subscriber(svc.keys.of("sim", "scene"), on_scene))
+            svc.subscribe(svc.keys.of("sim", "scene"), on_scene, name="scene", max_bytes=4096)
             truth_pub = svc.publisher(svc.keys.of("sim", "truth"))
             svc.set_state("running")
             seq = 0
