@@ -154,12 +154,17 @@ def test_a_router_restart_within_the_grace_keeps_the_grasp() -> None:
             assert status["control"]["servo"] is True and status["control"]["fault"] is None
             assert 0 < status["liveness"]["last_outage_s"] < 10.0
             wait_for(lambda: service_status(endpoint, RIG, "hand")["state"] == "running", timeout=15)
-            with client(endpoint) as session:  # the grasp is still held where the target put it
+            with client(endpoint) as session:  # the grasp goes on to where the target put it
                 j = Joiner(session)
                 wait_for(j.latest, timeout=10)
-                last = j.latest()
-                assert last is not None and last.status is not None and last.status["servo"] is True
-                assert float(np.max(np.abs(np.array(last.position) - POSES["pinch"]))) < 0.05
+
+                def at_pinch() -> bool:
+                    last = j.latest()
+                    assert last is not None and last.status is not None and last.status["servo"] is True
+                    return float(np.max(np.abs(np.array(last.position) - POSES["pinch"]))) < 0.05
+
+                # on a quiet host the router is back before the set-point ramp reaches the pose
+                wait_for(at_pinch, timeout=15)
 
 
 def test_a_flood_and_an_oversized_payload_leave_the_hand_holding(router: str) -> None:

@@ -91,7 +91,7 @@ class Monitor:
         self.died: dict[str, str] = {}  # service -> what happened, for the whole run
         self._seen: dict[str, float] = {}
         self._lock = threading.Lock()
-        self._poll_lock = threading.Lock()  # one round at a time: replies in the order asked
+        self._poll_lock = threading.RLock()  # one round, or one reply, judged at a time
         self._record: GraspRecord | None = None
         self._last: GraspRecord | None = None  # the newest record, for DEATH_GRACE
         self._hand_fault_count = 0
@@ -136,7 +136,7 @@ class Monitor:
     def _run(self) -> None:
         while not self._stop.wait(POLL_PERIOD):
             try:
-                self.poll()
+                self.poll(wait=False)
             except Exception as exc:  # the monitor must outlive any odd reply
                 log.warning("status poll failed: %s", exc)
 
@@ -150,37 +150,45 @@ class Monitor:
                     add(record.problems, Problem("died", name, text))
             raise ServiceDied(text)
 
-    def poll(self) -> None:
-        """One round: child processes, then every service's status."""
+    def poll(self, wait: bool = True) -> None:
+        """One round: child processes, then every service's status; with ``wait``, every reply
+        (or its timeout) is judged before this returns."""
         with self._poll_lock:
-            self._poll()
+            self._poll(wait)
 
-    def _poll(self) -> None:
+    def _poll(self, wait: bool) -> None:
         with contextlib.suppress(ServiceDied):
             self.check_exits()
         now = time.monotonic()
         # each service by its exact key, all at once: a wildcard query may be refused by the
-        # router's access control, and one service that does not answer must not delay the rest
-        replies: list[zenoh.Reply] = []
+        # router's access control; each reply is judged as it comes, so a service that does not
+        # answer (a stopped tracker) never holds back the others' states for its timeout
         try:
-            pending = [self.session.get(self.keys.status(name), timeout=POLL_TIMEOUT) for name in self.services]
-            for handler in pending:
-                replies.extend(handler)
+            if wait:
+                pending = [self.session.get(self.keys.status(name), timeout=POLL_TIMEOUT) for name in self.services]
+                for handler in pending:
+                    for reply in handler:
+                        self._on_reply(reply)
+            else:
+                for name in self.services:
+                    self.session.get(self.keys.status(name), handler=self._on_reply, timeout=POLL_TIMEOUT)
         except zenoh.ZError as exc:
             log.debug("status query: %s", exc)
-        for reply in replies:
-            if reply.ok is None:
-                continue
-            try:
-                status = decode_payload(reply.ok.payload, reply.ok.encoding)
-            except ValueError:
-                continue
-            if isinstance(status, dict) and isinstance(status.get("service"), str):
-                self._check(status, now)
         for name in self.services:
             last = self._seen.get(name)
             if last is not None and now - last > SILENCE and name not in self.died:
                 self._problem(Problem("silent", name, f"{name} answered no status query for {now - last:.1f} s"))
+
+    def _on_reply(self, reply: zenoh.Reply) -> None:
+        if reply.ok is None:
+            return
+        try:
+            status = decode_payload(reply.ok.payload, reply.ok.encoding)
+            if isinstance(status, dict) and isinstance(status.get("service"), str):
+                with self._poll_lock:
+                    self._check(status, time.monotonic())
+        except Exception as exc:  # the monitor must outlive any odd reply
+            log.warning("status reply not judged: %s", exc)
 
     def _check(self, status: dict[str, Any], now: float) -> None:
         name = status["service"]
