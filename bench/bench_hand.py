@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib.util
-import os
 import subprocess
 import sys
 import tempfile
@@ -22,17 +21,14 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from benchlib import cpu_seconds  # noqa: E402
+
 from common.messages import Joints  # noqa: E402
 from services.hand.driver import AllegroDriver  # noqa: E402
 from services.hand.service import HandConfig  # noqa: E402
 from tests.helpers import Proc, client, service_status, start_router  # noqa: E402
 
 SECONDS = 5.0
-
-
-def cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def bench_service() -> None:

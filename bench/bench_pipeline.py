@@ -9,7 +9,6 @@ Targets (issue 7): metrics at 1 kHz, p50 <= 2 ms, p99 <= 10 ms.
 
 from __future__ import annotations
 
-import os
 import sys
 import tempfile
 import threading
@@ -21,6 +20,8 @@ import numpy as np
 import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from benchlib import cpu_seconds
 
 from common.client import Client
 from common.messages import Forces
@@ -36,12 +37,6 @@ def rss_mib(pid: int) -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return float("nan")
-
-
-def cpu_seconds(pid: int) -> float:
-    """User plus system CPU time of a process, all its threads (Linux /proc)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def main() -> int:

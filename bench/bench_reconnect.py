@@ -26,15 +26,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from benchlib import free_port, spawn, stop  # noqa: E402
+
 from common.session import DEFAULT_RECONNECT, ZenohOptions, open_session  # noqa: E402
 
 ZENOH_RETRY = {"connect": {"retry": {"period_init_ms": 1000, "period_max_ms": 4000, "period_increase_factor": 2}}}
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_port(port: int, timeout: float = 15.0) -> None:
@@ -46,11 +42,6 @@ def wait_port(port: int, timeout: float = 15.0) -> None:
         except OSError:
             time.sleep(0.003)
     raise TimeoutError(f"router on port {port} did not open")
-
-
-def spawn(*args: str) -> subprocess.Popen[bytes]:
-    cmd = [sys.executable, *args]
-    return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
 def first_sample(endpoint: str, key: str, timeout: float = 30.0) -> float:
@@ -74,12 +65,12 @@ def trial_set(label: str, config_file: str | None, trials: int) -> list[float]:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     router_cmd = ("-m", "common.router", "--no-auth", "--listen", endpoint)
-    router = spawn(*router_cmd)
+    router = spawn(*router_cmd, stdout=subprocess.DEVNULL)
     wait_port(port)
     service_args = ["-m", "services.tactile", "--sim", "--rig", "rc", "--connect", endpoint, "--log-level", "ERROR"]
     if config_file:
         service_args += ["--zenoh-config", config_file]
-    service = spawn(*service_args)
+    service = spawn(*service_args, stdout=subprocess.DEVNULL)
     key = "graspq/rc/tactile/forces"
     out: list[float] = []
     try:
@@ -88,19 +79,14 @@ def trial_set(label: str, config_file: str | None, trials: int) -> list[float]:
             router.send_signal(signal.SIGTERM)
             router.wait(10)
             time.sleep(0.3 + 2.0 * i / max(1, trials - 1))  # outages of several lengths
-            router = spawn(*router_cmd)
+            router = spawn(*router_cmd, stdout=subprocess.DEVNULL)
             wait_port(port)
             up = time.monotonic()
             out.append(first_sample(endpoint, key) - up)
             time.sleep(0.5)
     finally:
-        for proc in (service, router):
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop(service)
+        stop(router)
     return out
 
 

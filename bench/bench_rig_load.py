@@ -12,7 +12,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -21,18 +20,14 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from benchlib import free_port
+
 ROOT = Path(__file__).resolve().parent.parent
 #: a valid grasp agrees when its unit Q_LRW is within this fraction of the truth's
 TOLERANCE = 0.35
 #: one experiment may take this long under load, s (nine grasps take about a minute on a quiet host)
 TIMEOUT = 1200.0
 HOG = "while True: pass"
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def agrees(row: dict[str, Any]) -> bool:

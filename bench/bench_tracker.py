@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import itertools
 import os
-import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -14,6 +12,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+from benchlib import free_port, percentile, spawn, stop  # noqa: E402
 
 from common.messages import Pose  # noqa: E402
 from common.session import ZenohOptions, open_session  # noqa: E402
@@ -51,33 +51,15 @@ def bench_driver(seconds: float = 3.0) -> None:
             print(f"driver {fmt:6s}: open {opened * 1000:.0f} ms, {rate:.1f} poses/s over {seconds:.0f} s")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def bench_service(seconds: float = 5.0) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     devnull = subprocess.DEVNULL
-    router = subprocess.Popen(
-        [sys.executable, "-m", "common.router", "--listen", endpoint, "--no-auth"],
-        cwd=ROOT,
-        env=env,
-        stdout=devnull,
-        stderr=devnull,
-    )
+    router = spawn("-m", "common.router", "--listen", endpoint, "--no-auth", stdout=devnull, env=env)
     svc = None
     try:
         time.sleep(1.0)
-        svc = subprocess.Popen(
-            [sys.executable, "-m", "services.tracker", "--sim", "--connect", endpoint, "--rig", "bench"],
-            cwd=ROOT,
-            env=env,
-            stdout=devnull,
-            stderr=devnull,
-        )
+        svc = spawn("-m", "services.tracker", "--sim", "--connect", endpoint, "--rig", "bench", stdout=devnull, env=env)
         got: list[tuple[float, Pose]] = []
         lock = threading.Lock()
 
@@ -99,22 +81,16 @@ def bench_service(seconds: float = 5.0) -> None:
             print("service: no poses received")
             return
         span = samples[-1][0] - samples[0][0]
-        lat = sorted(rx - msg.stamp for rx, msg in samples)
+        lat = [rx - msg.stamp for rx, msg in samples]
         gaps = sum(b.seq - a.seq - 1 for (_, a), (_, b) in itertools.pairwise(samples))
         print(
             f"service binary: {(len(samples) - 1) / span:.1f} poses/s over {span:.1f} s, "
-            f"seq gaps {gaps}, read->subscriber latency median {lat[len(lat) // 2] * 1000:.2f} ms, "
-            f"p99 {lat[int(len(lat) * 0.99)] * 1000:.2f} ms"
+            f"seq gaps {gaps}, read->subscriber latency median {percentile(lat, 0.5) * 1000:.2f} ms, "
+            f"p99 {percentile(lat, 0.99) * 1000:.2f} ms"
         )
     finally:
-        for proc in (svc, router):
-            if proc is not None and proc.poll() is None:
-                os.kill(proc.pid, signal.SIGTERM)
-                try:
-                    proc.wait(10)
-                except subprocess.TimeoutExpired:
-                    os.kill(proc.pid, signal.SIGKILL)
-                    proc.wait(5)
+        stop(svc)
+        stop(router)
 
 
 if __name__ == "__main__":

@@ -78,3 +78,11 @@ def file_path(flag_value: str | None, variable: str, flag: str = "--config") -> 
         return flag_value, flag
     from_env = os.environ.get(variable) or None
     return from_env, variable
+
+
+def whole_number(value: str, source: str) -> int:
+    """``value`` (from a flag or variable named ``source``) as an int; ValueError names the source."""
+    try:
+        return int(value)
+    except ValueError:
+        raise ValueError(f"{source}: {value!r} is not a whole number") from None

@@ -9,7 +9,7 @@ from typing import Any
 
 from common.messages import FINGERS
 from common.service import add_common_args, common_config, parse_or_exit, run
-from common.settings import load_yaml
+from common.settings import load_yaml, whole_number
 from services.ros2.bridge import TIMESTAMPING, Frames, InMap, Ros2Config
 from services.ros2.bridge import main as run_bridge
 from services.ros2.format import DURABILITY, HISTORY, RELIABILITY, FormatError, Qos
@@ -33,13 +33,6 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--config", metavar="FILE", help="YAML: joint_names, frames (GRASPQ_ROS2_CONFIG)")
     add_common_args(parser)
     return parser
-
-
-def _int(value: str, flag: str) -> int:
-    try:
-        return int(value)
-    except ValueError:
-        raise ValueError(f"{flag}: {value!r} is not a whole number") from None
 
 
 def _text(value: Any, where: str) -> str:
@@ -135,7 +128,7 @@ def build_config(args: argparse.Namespace) -> Ros2Config:
         extra["inbound"] = inmap_from(load_yaml(args.inbound, "--in"), "--in")
     domain = args.domain if args.domain is not None else os.environ.get("ROS_DOMAIN_ID") or "0"
     try:
-        qos = Qos(args.reliability, args.durability, args.history, _int(args.depth, "--depth"))
+        qos = Qos(args.reliability, args.durability, args.history, whole_number(args.depth, "--depth"))
     except FormatError as exc:
         raise ValueError(str(exc)) from None
     common = common_config(args)
@@ -143,7 +136,7 @@ def build_config(args: argparse.Namespace) -> Ros2Config:
         raise ValueError(f"--durability transient_local: {TIMESTAMPING}")
     config = Ros2Config(
         **common,
-        domain=_int(domain, "--domain" if args.domain is not None else "ROS_DOMAIN_ID"),
+        domain=whole_number(domain, "--domain" if args.domain is not None else "ROS_DOMAIN_ID"),
         namespace=args.namespace or "",
         node=args.node_name,
         qos=qos,

@@ -7,7 +7,7 @@ import os
 import sys
 
 from common.service import add_common_args, common_config, parse_or_exit, run
-from common.settings import file_path, load_yaml
+from common.settings import file_path, load_yaml, whole_number
 from services.tracker.service import TrackerConfig, fields_from_mapping
 from services.tracker.service import main as run_service
 
@@ -33,13 +33,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _int(value: str, flag: str) -> int:
-    try:
-        return int(value)
-    except ValueError:
-        raise ValueError(f"{flag}: {value!r} is not a whole number") from None
-
-
 def build_config(args: argparse.Namespace) -> TrackerConfig:
     """Flags over environment over file over defaults; ValueError names the bad field."""
     settings: dict[str, object] = {}
@@ -52,9 +45,9 @@ def build_config(args: argparse.Namespace) -> TrackerConfig:
     if args.port is not None:
         flags["port"] = args.port
     if args.baud is not None:
-        flags["baud"] = _int(args.baud, "--baud")
+        flags["baud"] = whole_number(args.baud, "--baud")
     if args.station is not None:
-        flags["station"] = _int(args.station, "--station")
+        flags["station"] = whole_number(args.station, "--station")
     if args.format is not None:
         flags["format"] = args.format
     if args.orientation is not None:
@@ -65,7 +58,7 @@ def build_config(args: argparse.Namespace) -> TrackerConfig:
             name, sep, st = item.partition("=")
             if not sep:
                 raise ValueError(f"--receiver: {item!r} must look like NAME=STATION, e.g. hand=2")
-            receivers[name] = _int(st, f"--receiver {name}")
+            receivers[name] = whole_number(st, f"--receiver {name}")
         flags["receivers"] = receivers
     settings.update(fields_from_mapping(flags))
     config = TrackerConfig(**common_config(args), sim=bool(args.sim), **settings)  # type: ignore[arg-type]
