@@ -49,11 +49,13 @@ def port_open(port: int) -> bool:
 class Proc:
     """A subprocess started with this interpreter, ended by PID (SIGTERM, then SIGKILL)."""
 
-    def __init__(self, *args: str, env: dict[str, str] | None = None) -> None:
+    def __init__(self, *args: str, env: dict[str, str] | None = None, prefix: tuple[str, ...] = ()) -> None:
+        """``prefix``: a command that execs the interpreter in turn (``ip netns exec NS``), so
+        the PID is still the Python process's own."""
         self._log = tempfile.TemporaryFile(mode="w+b")  # noqa: SIM115 (closed in __exit__)
         full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         self.popen = subprocess.Popen(
-            [sys.executable, *args],
+            [*prefix, sys.executable, *args],
             cwd=ROOT,
             env=full_env,
             stdin=subprocess.DEVNULL,

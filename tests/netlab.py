@@ -15,10 +15,8 @@ import itertools
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Sequence
@@ -26,7 +24,7 @@ from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any
 
-from tests.helpers import ROOT
+from tests.helpers import Proc
 
 #: graspq's router is secure by default where common/security.py exists (issue 16)
 HAS_SECURITY = importlib.util.find_spec("common.security") is not None
@@ -54,31 +52,14 @@ def sh(*args: str, ns: str | None = None, stdin: str | None = None) -> str:
     return done.stdout
 
 
-class NsProc:
+class NsProc(Proc):
     """A Python process in a namespace (``ip netns exec`` execs it, so its PID is the process's
     own), its stderr in a temporary file; ended by PID with SIGTERM, then SIGKILL."""
 
     def __init__(self, ns: str, *args: str, env: dict[str, str] | None = None) -> None:
-        self._log = tempfile.TemporaryFile(mode="w+b")  # noqa: SIM115 (closed in stop)
-        self.popen = subprocess.Popen(
-            ["ip", "netns", "exec", ns, sys.executable, *args],
-            cwd=ROOT,
-            env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE,
-            stderr=self._log,
-        )
-        self.pid = self.popen.pid
+        super().__init__(*args, env=env, prefix=("ip", "netns", "exec", ns))
         self.ns = ns
         self.args = args
-        self._final = ""
-
-    def output(self) -> str:
-        if self._log.closed:
-            return self._final
-        self._log.flush()
-        self._log.seek(0)
-        return self._log.read().decode(errors="replace")
 
     def alive(self) -> bool:
         return self.popen.poll() is None
@@ -93,15 +74,7 @@ class NsProc:
             os.kill(self.pid, sig)
 
     def stop(self, timeout: float = 10.0) -> int:
-        if self.alive():
-            os.kill(self.pid, signal.SIGTERM)
-            try:
-                self.popen.wait(timeout)
-            except subprocess.TimeoutExpired:
-                os.kill(self.pid, signal.SIGKILL)
-                self.popen.wait(5)
-        if self.popen.stdout is not None:
-            self.popen.stdout.close()
+        super().stop(timeout)
         if not self._log.closed:
             self._final = self.output()
             self._log.close()
