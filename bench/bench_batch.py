@@ -27,7 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from services.quality import batch_quality, grasp_quality
-from services.quality.lrw import RETRIED, SEARCHED_Q, SEARCHED_Q_SUM
+from services.quality.core.lrw import RETRIED, SEARCHED_Q, SEARCHED_Q_SUM
 
 #: (label, contacts, edges, values, cases, target grasps/s, batch size)
 ROWS = [

@@ -26,8 +26,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from services.quality import grasp_quality
-from services.quality.enumerate import enumerated_quality
-from services.quality.wrenches import (
+from services.quality.core.reference_enumeration import enumerated_quality
+from services.quality.core.wrenches import (
     primitive_wrenches,
     pyramid_forces,
     pyramid_frames,

@@ -27,12 +27,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from services.quality.contacts import Contact
+from common.messages import FINGERS
+from services.quality.core.contacts import Contact
+from services.quality.core.uncertainty import Draws, ErrorModel, Grasp, band, monte_carlo, perturbed, with_lower_bounds
 from services.quality.params import QualityParams
 from services.quality.score import score
-from services.quality.uncertainty import Draws, ErrorModel, Grasp, band, monte_carlo, perturbed, with_lower_bounds
-
-FINGERS = ("index", "middle", "ring", "thumb")
 
 
 def true_grasp(rng: np.random.Generator, n: int) -> Grasp:

@@ -10,13 +10,14 @@ from typing import Any
 
 import zenoh
 
-from common.keys import Keys
+from common.errors import LinkError
+from common.keys import ALIVE_ANY_RIG, Keys
 from common.messages import ENCODING, MessageError, Metrics, pack, unpack_map
 from common.session import ZenohOptions, open_session, resolve
 from common.settings import rig_name
 
 
-class QueryError(RuntimeError):
+class QueryError(LinkError):
     """A query got an error reply, or no reply in time."""
 
 
@@ -53,7 +54,7 @@ def get(session: zenoh.Session, selector: str, payload: Any = None, timeout: flo
 def rigs_alive(session: zenoh.Session, timeout: float = 1.0) -> dict[str, list[str]]:
     """Every rig with a service up on this network: rig -> its services (liveliness tokens)."""
     out: dict[str, list[str]] = {}
-    for reply in session.liveliness().get("graspq/*/@alive/*", timeout=timeout):
+    for reply in session.liveliness().get(ALIVE_ANY_RIG, timeout=timeout):
         if reply.ok is not None:
             parts = str(reply.ok.key_expr).split("/")
             if len(parts) == 4:

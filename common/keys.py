@@ -5,7 +5,8 @@ from __future__ import annotations
 import re
 
 PREFIX = "graspq"
-SERVICES = ("router", "hand", "tactile", "tracker", "quality", "world", "up")
+#: the liveliness tokens of every rig on the network
+ALIVE_ANY_RIG = f"{PREFIX}/*/@alive/*"
 _RIG = re.compile(r"^[A-Za-z0-9_\-]+$")
 
 

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
-FINGERS = ("index", "middle", "ring", "thumb")
-N_JOINTS = 16
+from common.geometry import transform
+from common.messages import FINGERS, N_JOINTS
 
 _SPLAY = 0.08726646255  # 5 degrees
 #: URDF joint limits (rad), right and left hand alike
@@ -22,24 +22,6 @@ LOWER = np.array([-0.47, -0.196, -0.174, -0.227] * 3 + [0.263, -0.105, -0.189, -
 UPPER = np.array([0.47, 1.61, 1.709, 1.618] * 3 + [1.396, 1.163, 1.644, 1.719], dtype=np.float64)
 #: the xacro joint_safety_margin between the URDF limits and the mechanical stops
 SAFETY_MARGIN = 0.1
-
-
-def rpy_matrix(rpy: Sequence[float]) -> np.ndarray:
-    """URDF fixed-axis roll-pitch-yaw to a 3x3 rotation, R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    r, p, y = (float(v) for v in rpy)
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    return rz @ ry @ rx
-
-
-def transform(xyz: Sequence[float] = (0, 0, 0), rpy: Sequence[float] = (0, 0, 0)) -> np.ndarray:
-    """4x4 homogeneous transform from a URDF origin."""
-    t = np.eye(4)
-    t[:3, :3] = rpy_matrix(rpy)
-    t[:3, 3] = np.asarray(xyz, dtype=np.float64)
-    return t
 
 
 @dataclass(frozen=True)
@@ -216,9 +198,6 @@ class HandModel:
             _thumb(s, thumb_tip),
         )
         return cls("right" if s > 0 else "left", fingers)
-
-    def with_limits(self, lower: np.ndarray, upper: np.ndarray) -> HandModel:
-        return replace(self, lower=np.asarray(lower, float), upper=np.asarray(upper, float))
 
     # ------------------------------------------------------------ FK
 

@@ -9,6 +9,8 @@ from typing import Any, ClassVar, TypeVar
 
 import msgpack
 
+from common.errors import ProtocolError
+
 VERSION = 1
 ENCODING = "application/msgpack"
 FINGERS = ("index", "middle", "ring", "thumb")
@@ -18,7 +20,7 @@ _NUMBERS = {int, float}  # exact types: bool, a subclass of int, is refused
 _UNIT_QUAT_TOL = 1e-3  # |q| may differ from 1 by this much (float32 wire formats, rounding)
 
 
-class MessageError(ValueError):
+class MessageError(ProtocolError):
     """A payload that is not a valid graspq message; the text names the field."""
 
 

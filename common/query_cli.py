@@ -9,14 +9,14 @@ from pathlib import Path
 from typing import Any
 
 from common.client import QueryError, get, rig_hint
-from common.keys import Keys
+from common.keys import PREFIX, Keys
 from common.session import add_zenoh_args, open_session, zenoh_options
 from common.settings import rig_name
 
 
 def resolve(key: str, rig: str) -> str:
     """Full keys pass through; a short key such as ``quality/latest`` is put under the rig."""
-    return key if key.startswith("graspq/") else f"{Keys(rig).root}/{key.lstrip('/')}"
+    return key if key.startswith(f"{PREFIX}/") else f"{Keys(rig).root}/{key.lstrip('/')}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with open_session(options) as session:
             replies = get(session, selector, payload, args.timeout)
-            hint = "" if replies or not selector.startswith(f"graspq/{rig}/") else rig_hint(session, rig)
+            hint = "" if replies or not selector.startswith(f"{Keys(rig).root}/") else rig_hint(session, rig)
     except QueryError as exc:
         print(f"graspq query: {exc}", file=sys.stderr)
         return 1

@@ -22,6 +22,8 @@ from typing import Any
 
 import zenoh
 
+from common.errors import LinkError
+
 log = logging.getLogger(__name__)
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -36,7 +38,7 @@ DEFAULT_RECONNECT = 0.5
 RECONNECT_FIRST = 0.1
 
 
-class SessionError(ConnectionError):
+class SessionError(LinkError, ConnectionError):
     """A Zenoh session could not be opened."""
 
 

@@ -14,12 +14,12 @@ sender's clock stepped back, and the stream starts again from them.
 from __future__ import annotations
 
 import bisect
-import math
 import threading
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
+from common.geometry import slerp
 
 #: samples in a row older than their stream's newest that mean the sender's clock stepped back
 #: (reordering in the network delays one sample, not ten; ten forces are 10 ms, ten poses 83 ms)
@@ -162,35 +162,3 @@ class PoseBuffer(StreamBuffer):
     def interpolate(self, v0: np.ndarray, v1: np.ndarray, s: float) -> np.ndarray:
         position = v0[:3] + s * (v1[:3] - v0[:3])
         return np.concatenate([position, slerp(v0[3:], v1[3:], s)])
-
-
-def slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
-    """The unit quaternion [w, x, y, z] a fraction s of the way from q0 to q1 along the shorter arc.
-
-    The same rotation as scipy's ``Slerp`` (a test compares them), which takes about 0.2 ms a call
-    (a fifth of a 1 kHz sample's budget; profiled in the quality service); written with floats,
-    as numpy's calls on 4-vectors also cost more than the arithmetic. With phi the angle between
-    the 4-vectors, q = (sin((1 - s) phi) q0 + sin(s phi) q1) / sin(phi), written with
-    sin(x) / x so that nearly equal rotations lose nothing.
-    """
-    a0, a1, a2, a3 = _unit(q0)
-    b0, b1, b2, b3 = _unit(q1)
-    if a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3 < 0.0:
-        b0, b1, b2, b3 = -b0, -b1, -b2, -b3  # the same rotation, on the shorter arc
-    d = math.sqrt((a0 - b0) ** 2 + (a1 - b1) ** 2 + (a2 - b2) ** 2 + (a3 - b3) ** 2)
-    e = math.sqrt((a0 + b0) ** 2 + (a1 + b1) ** 2 + (a2 + b2) ** 2 + (a3 + b3) ** 2)
-    phi = 2.0 * math.atan2(d, e)
-    base = _sin_over(phi)
-    wa, wb = (1.0 - s) * _sin_over((1.0 - s) * phi) / base, s * _sin_over(s * phi) / base
-    return np.array(_unit((wa * a0 + wb * b0, wa * a1 + wb * b1, wa * a2 + wb * b2, wa * a3 + wb * b3)))
-
-
-def _unit(q: Sequence[float] | np.ndarray) -> tuple[float, float, float, float]:
-    w, x, y, z = (float(c) for c in q)
-    norm = math.sqrt(w * w + x * x + y * y + z * z)
-    return w / norm, x / norm, y / norm, z / norm
-
-
-def _sin_over(x: float) -> float:
-    """sin(x) / x, 1 at 0."""
-    return math.sin(x) / x if x != 0.0 else 1.0

@@ -12,7 +12,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from common.client import Client, QueryError
+from graspq import Client, QueryError
 
 
 def equator_grasp(mu: float) -> dict:

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import os
+import threading
+import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -28,10 +31,75 @@ def private_state(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
             os.environ[name] = value
 
 
-@pytest.fixture(scope="session", autouse=True)
+@pytest.fixture(scope="session")
 def compiled_core() -> None:
     """Compile the quality core once, before any test starts a service that would compile it too."""
     warm_up()
+
+
+@pytest.fixture(autouse=True)
+def core_when_marked(request: pytest.FixtureRequest) -> None:
+    """Only tests marked ``core`` wait for the compile (up to a minute in a fresh checkout): a run
+    of the protocol and driver tests alone never pays for it."""
+    if request.node.get_closest_marker("core") is not None:
+        request.getfixturevalue("compiled_core")
+
+
+#: how long a test's threads, children and sessions may take to end after it returns
+LEAK_GRACE = 5.0
+#: sessions opened and not yet seen closed (zenoh's Session takes no weak reference)
+_sessions: list[zenoh.Session] = []
+_open = zenoh.open
+
+
+def _tracked_open(*args: object, **kwargs: object) -> zenoh.Session:
+    session = _open(*args, **kwargs)  # type: ignore[arg-type]
+    _sessions.append(session)
+    return session
+
+
+zenoh.open = _tracked_open  # type: ignore[assignment]
+
+
+def _children() -> set[int]:
+    """PIDs whose parent is this process, zombies included (a child ended but never waited for)."""
+    found = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == os.getpid():
+            found.add(int(stat.parent.name))
+    return found
+
+
+def _open_sessions() -> list[zenoh.Session]:
+    _sessions[:] = [session for session in _sessions if not session.is_closed()]
+    return list(_sessions)
+
+
+def _left(threads: set[threading.Thread], children: set[int], sessions: set[int]) -> list[str]:
+    left = [f"thread {t.name}" for t in threading.enumerate() if t not in threads and t.is_alive()]
+    left += [f"process {pid}" for pid in sorted(_children() - children)]
+    left += ["an open Zenoh session" for session in _open_sessions() if id(session) not in sessions]
+    return left
+
+
+@pytest.fixture(autouse=True)
+def nothing_left_behind() -> Iterator[None]:
+    """Fail a test that leaves a thread, a child process or a Zenoh session behind (after a grace
+    of ``LEAK_GRACE`` s for things already told to stop), as python-can's conftest checks its buses."""
+    # what module fixtures set up before this test is theirs to end
+    threads, children, sessions = set(threading.enumerate()), _children(), {id(s) for s in _open_sessions()}
+    yield
+    deadline = time.monotonic() + LEAK_GRACE
+    while (left := _left(threads, children, sessions)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    for session in _open_sessions():  # so that one leak fails one test, not every test after it
+        if id(session) not in sessions:
+            session.close()
+    assert not left, f"left behind: {', '.join(left)}"
 
 
 @pytest.fixture

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any
 
+from common.lifecycle import Closeable
 from tests.helpers import Proc
 
 #: graspq's router is secure by default where common/security.py exists (issue 16)
@@ -314,14 +315,17 @@ def answers(session: Any, rig: str, name: str) -> bool:
         return False
 
 
-class MetricsLog:
-    """Receipt times of ``quality/metrics`` on one client session."""
+class MetricsLog(Closeable):
+    """Receipt times of ``quality/metrics`` on one client session, until ``close()``."""
 
     def __init__(self, session: object, rig: str) -> None:
         self.lock = threading.Lock()
         self.times: list[float] = []
         self.last: dict[str, Any] | None = None
-        session.declare_subscriber(f"graspq/{rig}/quality/metrics", self._on)  # type: ignore[attr-defined]
+        self._sub = session.declare_subscriber(f"graspq/{rig}/quality/metrics", self._on)  # type: ignore[attr-defined]
+
+    def close(self) -> None:
+        self._sub.undeclare()
 
     def _on(self, sample: object) -> None:
         from common.messages import unpack_map

@@ -15,7 +15,8 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
-from common.kinematics import LOWER, UPPER, HandModel, SensorMount, adapter_mounts, default_mounts, transform
+from common.geometry import transform
+from common.kinematics import LOWER, UPPER, HandModel, SensorMount, adapter_mounts, default_mounts
 from common.messages import FINGERS
 from services.calibrate import fit
 from services.world.geometry import Shape
@@ -23,6 +24,8 @@ from services.world.physics import ContactWorld
 from services.world.scenario import PROBE_RADIUS, SceneObject
 from services.world.scenario import load as load_scenario
 from tests.helpers import ROOT, Proc, free_port, start_router, wait_for
+
+pytestmark = pytest.mark.core  # scores grasps: needs the compiled core (conftest)
 
 RADIUS = 0.010
 REACH = RADIUS + PROBE_RADIUS

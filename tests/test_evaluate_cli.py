@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.core  # scores grasps: needs the compiled core (conftest)
+
 ROOT = Path(__file__).resolve().parent.parent
 
 EQUATOR = {

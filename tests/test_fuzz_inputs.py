@@ -27,7 +27,7 @@ from common.messages import ENCODING, FINGERS, Forces, Joints, Pose, unpack_map
 from tests.helpers import Proc, client, query_map, service_status, wait_for
 from tests.netlab import DEVICES, LoopbackRig, MetricsLog, answers
 
-pytestmark = pytest.mark.timeout(1200)
+pytestmark = [pytest.mark.core, pytest.mark.timeout(1200)]
 
 RIG = "fuzz"
 EXAMPLES = int(os.environ.get("FUZZ_EXAMPLES", "200"))
@@ -284,9 +284,9 @@ def test_queryables_always_answer(rig: LoopbackRig, session: zenoh.Session, key:
 def test_metrics_flow_after_the_fuzz(rig: LoopbackRig, session: zenoh.Session) -> None:
     list(session.get(f"graspq/{RIG}/quality/params", payload=msgpack.packb(TEMPLATES["quality/params"]),
                      encoding=zenoh.Encoding(ENCODING), timeout=REPLY_TIMEOUT))  # fmt: skip
-    metrics = MetricsLog(session, RIG)
-    wait_for(lambda: metrics.count() > 10, timeout=30)
-    assert metrics.rate(3.0) > 10
+    with MetricsLog(session, RIG) as metrics:  # the session is the module's: end the subscriber here
+        wait_for(lambda: metrics.count() > 10, timeout=30)
+        assert metrics.rate(3.0) > 10
     check_alive(rig, session, log_sizes(rig))
     for name in rig.procs:
         assert service_status(rig.endpoint, RIG, name)["state"] != "error", name

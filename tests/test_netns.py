@@ -15,6 +15,7 @@ import pytest
 from tests.netlab import DEVICES, HAS_SECURITY, Lab, NsProc, missing_tools, state_env
 
 pytestmark = [
+    pytest.mark.core,
     pytest.mark.timeout(240),
     pytest.mark.skipif(missing_tools() is not None, reason=str(missing_tools())),
 ]

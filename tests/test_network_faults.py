@@ -23,7 +23,7 @@ from services.hand.control import load_settings
 from tests.helpers import client, port_open, query_map, service_status, wait_for
 from tests.netlab import DEVICES, LoopbackRig, MetricsLog, answers
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = [pytest.mark.core, pytest.mark.timeout(240)]
 
 RIG = "faults"
 POSE = "pinch"

@@ -7,8 +7,10 @@ import numpy as np
 import pytest
 
 from services.quality import batch_quality, grasp_quality
-from services.quality.batch import CASES, INVALID, OK
-from services.quality.tolerances import ZERO_FORCE_REL
+from services.quality.core.batch import CASES, INVALID, OK
+from services.quality.core.tolerances import ZERO_FORCE_REL
+
+pytestmark = pytest.mark.core  # scores grasps: needs the compiled core (conftest)
 
 N = 5  # contacts per row of the batch
 

@@ -4,7 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from services.quality.jit import cache_dir
+import pytest
+
+from services.quality.core.jit import cache_dir
+
+pytestmark = pytest.mark.core  # scores grasps: needs the compiled core (conftest)
 
 
 def test_cache_dir_changes_with_any_source_and_only_with_sources(tmp_path: Path) -> None:
@@ -33,10 +37,10 @@ def test_warm_up_compiles_every_path_the_service_takes() -> None:
     import sys
 
     script = """
-import numba, numpy as np, services.quality as package, pkgutil, importlib
+import numba, numpy as np, services.quality.core as package, pkgutil, importlib
 from services.quality.warm_up import warm_up
 warm_up()
-modules = [importlib.import_module("services.quality." + m.name) for m in pkgutil.iter_modules(package.__path__)]
+modules = [importlib.import_module("services.quality.core." + m.name) for m in pkgutil.iter_modules(package.__path__)]
 def signatures():
     return {(mod.__name__, name): len(obj.signatures) for mod in modules for name, obj in vars(mod).items()
             if isinstance(obj, numba.core.registry.CPUDispatcher)}

@@ -6,13 +6,15 @@ import numpy as np
 import pytest
 
 from services.quality import grasp_quality
-from services.quality.enumerate import enumerated_quality
-from services.quality.wrenches import (
+from services.quality.core.reference_enumeration import enumerated_quality
+from services.quality.core.wrenches import (
     primitive_wrenches,
     pyramid_forces,
     pyramid_frames,
     wrench_maps,
 )
+
+pytestmark = pytest.mark.core  # scores grasps: needs the compiled core (conftest)
 
 
 def random_grasp(rng: np.random.Generator, n: int, spread: float):

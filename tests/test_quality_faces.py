@@ -1,4 +1,4 @@
-"""The compiled search levels: every face-dimension assignment, ordered for the search."""
+"""The compiled search levels (pyramid_faces.py): every face-dimension assignment, ordered for the search."""
 
 from __future__ import annotations
 
@@ -6,7 +6,9 @@ import itertools
 
 import pytest
 
-from services.quality.faces import assignments
+from services.quality.core.pyramid_faces import assignments
+
+pytestmark = pytest.mark.core  # scores grasps: needs the compiled core (conftest)
 
 
 @pytest.mark.parametrize(("n", "total"), [(1, 5), (2, 5), (3, 5), (4, 5), (5, 5), (2, 6), (4, 6), (5, 6)])

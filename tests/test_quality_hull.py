@@ -1,4 +1,4 @@
-"""The expanding inner hull (hull.py): its beneath-beyond steps against Qhull, its values against
+"""The expanding inner hull (inner_hull.py): its beneath-beyond steps against Qhull, its values against
 the facet-candidate search, and the fallback to the search when a check fails."""
 
 from __future__ import annotations
@@ -10,18 +10,21 @@ import numpy as np
 import pytest
 from scipy.spatial import ConvexHull
 
-from services.quality import grasp_quality, hull, lrw
-from services.quality.wrenches import primitive_wrenches, pyramid_forces, pyramid_frames, wrench_maps
+from services.quality import grasp_quality
+from services.quality.core import inner_hull, lrw
+from services.quality.core.wrenches import primitive_wrenches, pyramid_forces, pyramid_frames, wrench_maps
+
+pytestmark = pytest.mark.core  # scores grasps: needs the compiled core (conftest)
 
 
 def insert_all(points: np.ndarray):
     """The hull of ``points`` (general position) built by the module's own steps: the simplex of
     the first seven, then every point that some facet sees, from the facet that sees it most."""
     scale = float(np.linalg.norm(points, axis=1).max())
-    eps, fit = hull.EPS_REL * scale, hull.FIT_REL * scale
+    eps, fit = inner_hull.EPS_REL * scale, inner_hull.FIT_REL * scale
     pts = np.empty_like(points)
     pts[:7] = points[:7]
-    state, ok = hull._new_hull(pts, fit, 8)
+    state, ok = inner_hull._new_hull(pts, fit, 8)
     assert ok
     counts = np.array([7, 0])
     npts = 7
@@ -33,11 +36,11 @@ def insert_all(points: np.ndarray):
             continue
         pts[npts] = x
         npts += 1
-        nv, nh = hull._horizon(state, int(heights.argmax()), x, npts, eps)
+        nv, nh = inner_hull._horizon(state, int(heights.argmax()), x, npts, eps)
         cap = state[0].shape[0]
         if counts[1] + cap - counts[0] < nh:
-            state = hull._grown(state, max(2 * cap, counts[0] + nh))
-        assert hull._cone(state, counts, nv, nh, npts - 1, pts, fit)
+            state = inner_hull._grown(state, max(2 * cap, counts[0] + nh))
+        assert inner_hull._cone(state, counts, nv, nh, npts - 1, pts, fit)
     return state, counts, pts[:npts]
 
 
@@ -64,7 +67,7 @@ def test_an_open_horizon_is_refused():
     fv = np.array([[0, 1, 2, 3, 4, 9]])
     fn = np.zeros((1, 6), np.int64)
     hor = np.array([[0, 5]])
-    assert not hull._link(fv, fn, hor, np.array([0]), 1)  # its five 4-faces have no partner
+    assert not inner_hull._link(fv, fn, hor, np.array([0]), 1)  # its five 4-faces have no partner
 
 
 def wrenches(p, axes, reference, mu, m, rho):
@@ -107,22 +110,22 @@ def test_a_one_sided_grasp_is_open():
     rng = np.random.default_rng(5)
     p = 0.05 * rng.normal(size=(4, 3))
     w = wrenches(p, np.tile([0.0, 0.0, 1.0], (4, 1)), np.zeros(3), 0.5, 6, 10.0)  # all push up
-    status, value, _ = hull.expand(w, np.ones(4), 1e-9, hull.MAX_POINTS)
-    assert status == hull.OPEN and value <= 1e-9
+    status, value, _ = inner_hull.expand(w, np.ones(4), 1e-9, inner_hull.MAX_POINTS)
+    assert status == inner_hull.OPEN and value <= 1e-9
 
 
 def test_a_capped_hull_fails_and_the_search_gives_the_values():
     rng = np.random.default_rng(8)
     p, axes, reference, mags = random_grasp(rng, 4)
     w = wrenches(p, axes, reference, 0.5, 8, 10.0)
-    assert hull.expand(w, np.ones(4), 1e-9, 1)[0] == hull.FAILED  # needs more than one point
-    assert hull.expand(w, np.ones(4), 1e-9, hull.MAX_POINTS)[0] == hull.DONE
+    assert inner_hull.expand(w, np.ones(4), 1e-9, 1)[0] == inner_hull.FAILED  # needs more than one point
+    assert inner_hull.expand(w, np.ones(4), 1e-9, inner_hull.MAX_POINTS)[0] == inner_hull.DONE
     weights = np.stack([np.ones(4), mags])
     nan = np.full((4, 3), np.nan)
     args = (p, axes, nan, 0.5, 8, 10.0, reference, weights)
     both = lrw.WANT_Q | lrw.WANT_Q_SUM
     capped = lrw._core(*args, 1, both)
-    full = lrw._core(*args, hull.MAX_POINTS, both)
+    full = lrw._core(*args, inner_hull.MAX_POINTS, both)
     searched = lrw._core(*args, 0, both)
     for a, b, c in zip(capped[:4], full[:4], searched[:4], strict=True):
         np.testing.assert_array_equal(a, c)  # every value came from the search
@@ -138,7 +141,7 @@ def test_the_search_is_not_attempted_beyond_its_contact_limit():
     p, axes, reference, mags = random_grasp(rng, n)
     args = (p, axes, np.full((n, 3), np.nan), 0.5, 6, 10.0, reference, np.stack([np.ones(n), mags]))
     both = lrw.WANT_Q | lrw.WANT_Q_SUM
-    assert lrw._core(*args, hull.MAX_POINTS, both)[0].all()  # the hull alone scores this grasp
+    assert lrw._core(*args, inner_hull.MAX_POINTS, both)[0].all()  # the hull alone scores this grasp
     q, q_sum, closed, unresolved, _ = lrw._core(*args, 1, both)  # a hull that fails at once
     assert unresolved.all() and not closed.any() and not q.any() and not q_sum.any()
     with pytest.raises(lrw.QualityError, match=f"at most {lrw.SEARCH_MAX_CONTACTS} contacts, got {n}"):
@@ -151,13 +154,13 @@ def test_hull_value_never_falls_below_the_search():
     for _ in range(10):
         p, axes, reference, _ = random_grasp(rng, 4)
         w = wrenches(p, axes, reference, 0.4, 6, 10.0)
-        status, value, _ = hull.expand(w, np.ones(4), 1e-9, hull.MAX_POINTS)
+        status, value, _ = inner_hull.expand(w, np.ones(4), 1e-9, inner_hull.MAX_POINTS)
         q = grasp_quality(p, axes, 0.4, 6, rho=10.0, reference=reference, method="search").unit
-        if status == hull.DONE:
+        if status == inner_hull.DONE:
             assert q.force_closure
-            assert q.q_lrw * (1 - 1e-13) <= value <= q.q_lrw * (1 + hull.STOP_REL) + hull.EPS_REL * 40
+            assert q.q_lrw * (1 - 1e-13) <= value <= q.q_lrw * (1 + inner_hull.STOP_REL) + inner_hull.EPS_REL * 40
         else:
-            assert status == hull.OPEN and not q.force_closure
+            assert status == inner_hull.OPEN and not q.force_closure
 
 
 def fallback_case():
@@ -179,12 +182,12 @@ def test_the_near_coplanar_grasp_is_repaired_not_searched():
     weights = np.stack([np.ones(len(p)), kw["magnitudes"]])
     both = lrw.WANT_Q | lrw.WANT_Q_SUM
     q, q_sum, closed, unresolved, fallbacks = lrw._core(
-        p, axes, np.full(p.shape, np.nan), mu, m, kw["rho"], kw["reference"], weights, hull.MAX_POINTS, both
+        p, axes, np.full(p.shape, np.nan), mu, m, kw["rho"], kw["reference"], weights, inner_hull.MAX_POINTS, both
     )
     assert closed.all() and not unresolved.any()
     assert not fallbacks.any()  # no retry and no search: the hull finished on its own
     w = wrenches(p, axes, kw["reference"], mu, m, kw["rho"])
-    assert hull.expand(w, np.ones(len(p)), 1e-9, hull.MAX_POINTS)[0] == hull.DONE
+    assert inner_hull.expand(w, np.ones(len(p)), 1e-9, inner_hull.MAX_POINTS)[0] == inner_hull.DONE
     searched = grasp_quality(*args, **kw, method="search")
     assert searched.measured is not None
     want = [searched.unit.q_lrw, searched.unit.q_lrw_sum, searched.measured.q_lrw, searched.measured.q_lrw_sum]
@@ -206,15 +209,15 @@ def test_a_retry_at_the_coarser_tolerance_spares_the_search():
         )
     w = wrenches(p, axes, reference, mu, m, 10.0)
     threshold = 1e-9 * mags.max() * np.linalg.norm(w, axis=2).max()
-    assert hull.expand(w, mags, threshold, hull.MAX_POINTS)[0] == hull.FAILED
-    status, value, _ = hull.expand(w, mags, threshold, hull.MAX_POINTS, hull.RETRY_EPS_REL)
-    assert status == hull.DONE
+    assert inner_hull.expand(w, mags, threshold, inner_hull.MAX_POINTS)[0] == inner_hull.FAILED
+    status, value, _ = inner_hull.expand(w, mags, threshold, inner_hull.MAX_POINTS, inner_hull.RETRY_EPS_REL)
+    assert status == inner_hull.DONE
     searched = grasp_quality(p, axes, mu, m, rho=10.0, reference=reference, magnitudes=mags, method="search")
     assert searched.measured is not None
     assert value == pytest.approx(searched.measured.q_lrw, rel=1e-12)
     both = lrw.WANT_Q | lrw.WANT_Q_SUM
     args = (p, axes, np.full((n, 3), np.nan), mu, m, 10.0, reference, np.stack([np.ones(n), mags]))
-    fallbacks = lrw._core(*args, hull.MAX_POINTS, both)[4]
+    fallbacks = lrw._core(*args, inner_hull.MAX_POINTS, both)[4]
     assert fallbacks[1] == lrw.RETRIED
 
 

@@ -10,6 +10,8 @@ from scipy.spatial.transform import Rotation
 
 from services.quality import grasp_quality
 
+pytestmark = pytest.mark.core  # scores grasps: needs the compiled core (conftest)
+
 SETTINGS = settings(max_examples=30, deadline=None, derandomize=True)
 
 
@@ -154,8 +156,8 @@ def test_the_quick_span_test_never_disagrees_with_the_svd():
     whose singular values fall from 1 to a ratio of 1e-12..1e-2, around RANK_REL among them, and
     magnitudes over 12 orders. It spares the SVD wherever the ratio is above 1e-6 (below, the
     Gram matrix cannot resolve it)."""
-    from services.quality.lrw import _surely_spans
-    from services.quality.tolerances import RANK_REL
+    from services.quality.core.lrw import _surely_spans
+    from services.quality.core.tolerances import RANK_REL
 
     rng = np.random.default_rng(7)
     clear = 0

@@ -7,6 +7,8 @@ import pytest
 
 from services.quality import GraspInputError, evaluate, grasp_quality
 
+pytestmark = pytest.mark.core  # scores grasps: needs the compiled core (conftest)
+
 
 def equator() -> np.ndarray:
     a = np.radians([0.0, 120.0, 240.0])

@@ -16,17 +16,17 @@ import yaml
 import zenoh
 
 from common.client import Client, QueryError
+from common.geometry import invert, pose_matrix
 from common.kinematics import HandModel
 from common.messages import ENCODING, FINGERS, Forces, Joints, Pose
 from common.service import Service
 from common.session import ZenohOptions
 from services.quality import evaluate
-from services.quality.contacts import invert, pose_matrix
 from services.quality.params import QualityParams
 from services.quality.service import CHANNEL, FAIL_RUN, QualityConfig, QualityPipeline
 from tests.helpers import Proc, client, query_map, service_status, wait_for
 
-pytestmark = pytest.mark.timeout(90)
+pytestmark = [pytest.mark.core, pytest.mark.timeout(90)]
 
 RIG = "qtest"
 Q = np.deg2rad([-5, 26, 58, 51, 5, 27, 59, 51, 0, 0, 10, 10, 77, 10, 68, 11])

@@ -12,8 +12,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.quality.lrw import GraspQuality
-from services.quality.uncertainty import (
+from services.quality.core.lrw import GraspQuality
+from services.quality.core.uncertainty import (
     Draws,
     ErrorModel,
     Grasp,
@@ -25,6 +25,8 @@ from services.quality.uncertainty import (
     quantile_rank,
     with_lower_bounds,
 )
+
+pytestmark = pytest.mark.core  # scores grasps: needs the compiled core (conftest)
 
 #: the property test's examples; GRASPQ_PROPERTY_EXAMPLES=5000 for a long run
 EXAMPLES = int(os.environ.get("GRASPQ_PROPERTY_EXAMPLES", "200"))
@@ -313,7 +315,7 @@ def test_decimated_thread_attaches_the_newest_block_with_its_age():
     import threading
     import time
 
-    from services.quality.uncertainty import Decimated
+    from services.quality.core.uncertainty import Decimated
 
     g = unique_grasp()
     g.slots = np.array([0, 1, 3])

@@ -26,16 +26,17 @@ import zenoh
 from scipy.spatial.transform import Rotation
 
 from common.client import Client
+from common.geometry import invert, pose_matrix
 from common.kinematics import HandModel
 from common.messages import ENCODING, FINGERS, Joints, Pose
 from common.pty import Pty
-from services.quality.contacts import ContactModel, contacts, invert, pose_matrix, refusals
+from services.quality.core.contacts import ContactModel, contacts, refusals
 from services.tactile import protocol as p
 from services.tactile.driver import OptoForceDriver, PortSpec
 from services.tactile.simulator import OptoForceSimulator
 from tests.helpers import Proc, client, service_status, wait_for
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.core, pytest.mark.timeout(120)]
 
 #: the first bytes of the real capture: the tail of a frame cut by the port opening, the config
 #: ack, and the first data frame (counter 11626, Fx -9, Fy -5, Fz +7 counts: no load)

@@ -22,7 +22,7 @@ from services.recorder import schemas
 from services.recorder.mcapio import NotRecordable, Reading, from_json, to_json
 from tests.helpers import Proc, client, query_map, wait_for
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.core, pytest.mark.timeout(120)]
 
 RIG = "rec"
 ROOT = Path(__file__).resolve().parent.parent

@@ -24,6 +24,8 @@ from services.ros2.format import Attachment, Qos, gid
 from tests.helpers import Proc, client, query_map, wait_for
 from tests.test_ros2_format import independent, metrics
 
+pytestmark = pytest.mark.core  # scores grasps: needs the compiled core (conftest)
+
 JOINT_STATE_HASH = "RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e"
 DDS = {
     codec.JOINT_STATE: "sensor_msgs::msg::dds_::JointState_",

@@ -20,7 +20,7 @@ from common.keys import Keys
 from common.session import SessionError, ZenohOptions, open_session
 from tests.helpers import ROOT, Proc, free_port, port_open, query_map, start_router, wait_for
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.core, pytest.mark.timeout(120)]
 RIG = "sec"
 KEYS = Keys(RIG)
 TARGET = KEYS.of("hand", "target")

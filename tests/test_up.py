@@ -17,7 +17,7 @@ from services.world.scenario import load as load_scenario
 from services.world.up import EXIT_INTERRUPTED, EXIT_INVALID, EXIT_OK
 from tests.helpers import Proc, free_port, wait_for
 
-pytestmark = pytest.mark.timeout(180)
+pytestmark = [pytest.mark.core, pytest.mark.timeout(180)]
 
 
 def leftovers(rig: str) -> list[str]:

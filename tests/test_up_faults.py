@@ -15,7 +15,7 @@ from services.world.up import EXIT_DIED, EXIT_INVALID
 from tests.helpers import Proc, free_port
 from tests.test_up import leftovers
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = [pytest.mark.core, pytest.mark.timeout(240)]
 
 
 def run_with(fault: str, tmp_path: Path, duration: float = 1.0) -> tuple[int, str, dict[str, Any]]:

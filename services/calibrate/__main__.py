@@ -33,7 +33,7 @@ from common.session import add_zenoh_args, zenoh_options
 from common.settings import rig_name
 from services.calibrate import fit
 from services.calibrate.link import RigError, RigLink
-from services.quality.contacts import ContactModel
+from services.quality.core.contacts import ContactModel
 
 ROOT = Path(__file__).resolve().parents[2]
 EXIT_OK, EXIT_USAGE, EXIT_FAILED, EXIT_RIG = 0, 2, 3, 4

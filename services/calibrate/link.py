@@ -15,6 +15,7 @@ import numpy as np
 import zenoh
 
 from common.client import QueryError, get
+from common.errors import LinkError
 from common.keys import Keys
 from common.messages import FINGERS, Forces, Joints, MessageError, Pose, unpack_map
 from common.session import ZenohOptions, open_session
@@ -23,7 +24,7 @@ from common.session import ZenohOptions, open_session
 KEEP = 500
 
 
-class RigError(RuntimeError):
+class RigError(LinkError):
     """The rig did not answer or did not deliver what a step needs; the text says what to check."""
 
 

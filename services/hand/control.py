@@ -18,6 +18,7 @@ import msgpack
 import numpy as np
 import yaml
 
+from common.errors import ConfigError, ProtocolError
 from common.kinematics import LOWER, UPPER, SensorMount, default_mounts, mounts_from_config
 
 from . import protocol as p
@@ -35,12 +36,8 @@ DEFAULT_MAX_SPEED = 2.0
 MAX_PAYLOAD = 4096
 
 
-class TargetError(ValueError):
+class TargetError(ProtocolError):
     """A target or servo payload that cannot be used; the message is the reason."""
-
-
-class ConfigError(ValueError):
-    """A bad hand configuration (poses, gains); the message names the field."""
 
 
 @dataclass

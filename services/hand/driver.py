@@ -17,6 +17,8 @@ from typing import Any
 import can
 import numpy as np
 
+from common.errors import DeviceError
+
 from . import protocol as p
 
 log = logging.getLogger(__name__)
@@ -27,7 +29,7 @@ _GRACE_FRAMES = 64
 _GRACE_PERIODS = 2
 
 
-class DriverError(Exception):
+class DriverError(DeviceError):
     """Base of the hand driver errors."""
 
 

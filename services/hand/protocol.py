@@ -11,6 +11,8 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
+from common import errors
+
 # Message IDs (9 bits); wire id = (msg_id << 2) | device_id.
 SERVO_ON = 0x40
 SERVO_OFF = 0x41
@@ -38,7 +40,7 @@ TORQUE_CLAMPS = np.array([375, 675, 450, 285] * 3 + [525, 405, 270, 270], dtype=
 _INT16x4 = struct.Struct("<4h")
 
 
-class ProtocolError(ValueError):
+class ProtocolError(errors.ProtocolError):
     """A CAN frame that cannot be decoded as Allegro v4."""
 
     reason = "garbled"

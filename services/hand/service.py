@@ -21,10 +21,11 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from common.errors import ConfigError
 from common.messages import Joints, pack
 from common.service import Service, ServiceConfig
 
-from .control import MAX_PAYLOAD, ConfigError, HandControl, TargetError, load_settings, parse_servo
+from .control import MAX_PAYLOAD, HandControl, TargetError, load_settings, parse_servo
 from .driver import AllegroDriver, JointSet
 from .simulator import AllegroSimulator
 

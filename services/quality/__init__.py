@@ -1,7 +1,23 @@
-"""Grasp quality core: exact largest resisted wrench (Q_LRW, Q'_LRW) and extra measures."""
+"""The quality service and, in ``core``, the grasp-quality library it runs (Q_LRW, Q'_LRW, measures)."""
 
-from .batch import batch_quality
-from .evaluate import MEASURES, GraspInputError, evaluate
-from .lrw import CaseQuality, GraspQuality, grasp_quality
+from .core import (
+    MEASURES,
+    CaseQuality,
+    GraspInputError,
+    GraspQuality,
+    QualityError,
+    batch_quality,
+    evaluate,
+    grasp_quality,
+)
 
-__all__ = ["MEASURES", "CaseQuality", "GraspInputError", "GraspQuality", "batch_quality", "evaluate", "grasp_quality"]
+__all__ = [
+    "MEASURES",
+    "CaseQuality",
+    "GraspInputError",
+    "GraspQuality",
+    "QualityError",
+    "batch_quality",
+    "evaluate",
+    "grasp_quality",
+]

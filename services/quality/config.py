@@ -6,11 +6,11 @@ import math
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import yaml
 
+from common.geometry import transform_of
 from common.kinematics import HandModel, mounts_from_config
-from services.quality.contacts import ContactModel, pose_matrix
+from services.quality.core.contacts import ContactModel
 from services.quality.params import QualityParams
 from services.quality.service import QualityConfig
 from services.quality.state import default_state_file
@@ -38,24 +38,6 @@ def _number(data: dict[str, Any], name: str, default: float, low: float, prefix:
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or value < low:
         raise ValueError(f"{prefix}{name}: expected a number >= {low}, got {value!r}")
     return float(value)
-
-
-def transform_of(entry: Any, name: str) -> np.ndarray:
-    """``{position: [x,y,z], orientation: [w,x,y,z]}`` -> 4x4."""
-    if not isinstance(entry, dict):
-        raise ValueError(f"{name}: expected {{position: [x, y, z], orientation: [w, x, y, z]}}")
-    position = entry.get("position", [0.0, 0.0, 0.0])
-    orientation = entry.get("orientation", [1.0, 0.0, 0.0, 0.0])
-    try:
-        p = np.asarray(position, dtype=np.float64)
-        q = np.asarray(orientation, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name}: position and orientation must be lists of numbers") from None
-    if p.shape != (3,) or q.shape != (4,) or not np.all(np.isfinite(p)) or not np.all(np.isfinite(q)):
-        raise ValueError(f"{name}: position needs 3 and orientation 4 finite numbers")
-    if abs(np.linalg.norm(q) - 1.0) > 1e-3:
-        raise ValueError(f"{name}.orientation: expected a unit quaternion [w, x, y, z]")
-    return pose_matrix(p, q)
 
 
 def state_file_of(data: dict[str, Any], rig: str) -> Path | None:

@@ -7,7 +7,7 @@ import json
 import sys
 from typing import Any
 
-from .evaluate import GraspInputError, evaluate, parse_measures
+from .core.evaluate import GraspInputError, evaluate, parse_measures
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -6,17 +6,17 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from common.errors import ConfigError
 from common.messages import FINGERS
-from services.quality.evaluate import MAX_VOLUME_POINTS
-from services.quality.uncertainty import ErrorModel
+from services.quality.core.evaluate import MAX_VOLUME_POINTS, MEASURES
+from services.quality.core.uncertainty import ErrorModel
 
-KNOWN_MEASURES = ("sigma_min", "volume", "isotropy")
 #: Hz: the volume measure takes seconds a set (Qhull over (edges + 1)^contacts points; measured in
 #: docs/quality-service.md), so a service serves it only at this rate or below
 VOLUME_MAX_RATE = 0.2
 
 
-class Unservable(ValueError):
+class Unservable(ConfigError):
     """Params that are valid but that the service cannot serve (every set would fail, or not at
     its rate); the text names the field and the reason."""
 
@@ -57,8 +57,8 @@ class QualityParams:
             raise ValueError(f"rho: expected a finite number > 0, got {rho!r}")
         if isinstance(measures, str):
             measures = [m for m in measures.split(",") if m]
-        if not isinstance(measures, list | tuple) or any(m not in KNOWN_MEASURES for m in measures):
-            raise ValueError(f"measures: expected a list from {KNOWN_MEASURES}, got {measures!r}")
+        if not isinstance(measures, list | tuple) or any(m not in MEASURES for m in measures):
+            raise ValueError(f"measures: expected a list from {MEASURES}, got {measures!r}")
         uncertainty = self.uncertainty.updated(changes.get("uncertainty", {}))  # a partial map changes those fields
         return QualityParams(float(mu), int(edges), float(rho), tuple(measures), uncertainty)
 

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from services.quality.contacts import Contact
+from services.quality.core.contacts import Contact
 from services.quality.params import QualityParams
 
 NOT_CLOSURE = {"q_lrw": 0.0, "q_lrw_sum": 0.0, "force_closure": False}

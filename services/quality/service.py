@@ -18,12 +18,12 @@ import zenoh
 from common.messages import ENCODING, FINGERS, Forces, Joints, MessageError, Pose, pack, unpack_map
 from common.service import Service, ServiceConfig
 from common.sync import LateRun, PoseBuffer, StampBounds, StreamBuffer
-from services.quality.contacts import Contact, ContactModel, contacts
+from services.quality.core.contacts import Contact, ContactModel, contacts
+from services.quality.core.uncertainty import Decimated, Grasp, with_lower_bounds
 from services.quality.history import MetricsRing, parse_history_parameters
 from services.quality.params import QualityParams, Unservable
 from services.quality.score import score
 from services.quality.state import load_params, save_params
-from services.quality.uncertainty import Decimated, Grasp, with_lower_bounds
 from services.quality.warm_up import warm_up
 
 STREAMS = ("joints", "forces", "pose")
@@ -469,7 +469,7 @@ class QualityPipeline:
         assert q is not None and pose is not None
         palm = None
         if hand is not None:
-            from services.quality.contacts import pose_matrix
+            from common.geometry import pose_matrix
 
             palm = pose_matrix(hand.value[:3], hand.value[3:]) @ self.config.palm_in_hand_receiver
         ages = {"joints": q.age, "pose": pose.age}
@@ -520,7 +520,8 @@ class QualityPipeline:
             forces = np.array([c.force for c in found])
             receivers = None
             if palm is not None:  # a hand receiver's errors move the hand about that receiver too
-                from services.quality.contacts import invert, object_from_palm
+                from common.geometry import invert
+                from services.quality.core.contacts import object_from_palm
 
                 hand = object_from_palm(self.config.contact, pose, palm) @ invert(self.config.palm_in_hand_receiver)
                 receivers = np.array([[0.0, 0.0, 0.0], hand[:3, 3]])

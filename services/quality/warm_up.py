@@ -9,9 +9,9 @@ import time
 
 import numpy as np
 
-from .contacts import ContactModel
-from .evaluate import evaluate
-from .lrw import grasp_quality
+from .core.contacts import ContactModel
+from .core.evaluate import evaluate
+from .core.lrw import grasp_quality
 
 
 def warm_up() -> float:

@@ -13,13 +13,14 @@ import zstandard
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 
+from common.errors import ProtocolError
 from common.messages import MessageError, pack, unpack_map
 
 #: MCAP's ``sequence`` is a uint32; a larger ``seq`` is stored modulo 2**32 (the JSON keeps it whole)
 SEQUENCE_MASK = 0xFFFFFFFF
 
 
-class NotRecordable(ValueError):
+class NotRecordable(ProtocolError):
     """A payload that cannot be stored as a JSON message; ``reason`` is the drop counter's name."""
 
     def __init__(self, reason: str, detail: str) -> None:

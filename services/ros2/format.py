@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import xxhash
 
+from common.errors import ProtocolError
+
 ADMIN_SPACE = "@ros2_lv"
 NODE, PUBLISHER, SUBSCRIPTION = "NN", "MP", "MS"
 #: ``/`` inside one key chunk of a liveliness token (liveliness_utils.cpp ``SLASH_REPLACEMENT``)
@@ -27,7 +29,7 @@ _TOKEN = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _TYPE = re.compile(r"^([A-Za-z][A-Za-z0-9_]*)/msg/([A-Z][A-Za-z0-9]*)$")
 
 
-class FormatError(ValueError):
+class FormatError(ProtocolError):
     """A name, token or attachment that is not in rmw_zenoh's format; the text says which part."""
 
 

@@ -24,11 +24,12 @@ from typing import Any
 
 import serial
 
+from common.errors import DeviceError
+from common.messages import FINGERS
 from services.tactile import protocol as p
 
 log = logging.getLogger(__name__)
 
-FINGERS = ("index", "middle", "ring", "thumb")
 PLACEHOLDER_SCALE = (400.9, 400.9, 400.9)  # OMD-20-SE-40N "40 N @ 16037 counts"; not per axis
 BAUDRATE = 1_000_000
 READ_TIMEOUT = 0.05  # s; bounds how long a reader waits for bytes (and notices a stop)
@@ -47,7 +48,7 @@ DropHook = Callable[[str, str], None]  # (reason, detail), once per dropped fram
 StateHook = Callable[[int, str, str], None]  # (port index, state, detail)
 
 
-class TactileError(Exception):
+class TactileError(DeviceError):
     """Base of the tactile driver's errors."""
 
 

@@ -9,6 +9,8 @@ import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 
+from common import errors
+
 HEADER_DATA = b"\xaa\x07\x08"
 HEADER_ACK = b"\xaa\x00\x50\x01"
 HEADER_SERIAL = b"\xaa\x00\x12\x08"
@@ -46,7 +48,7 @@ SENSOR_ERRORS = {0: "", 1: "sensor_not_detected", 2: "sensor_failure", 4: "tempe
 COUNTER_MODULO = 1 << 16
 
 
-class ProtocolError(ValueError):
+class ProtocolError(errors.ProtocolError):
     """A value cannot be encoded in the OptoForce protocol."""
 
 

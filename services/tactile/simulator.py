@@ -21,12 +21,13 @@ import time
 from collections.abc import Mapping, Sequence
 from types import TracebackType
 
+from common.errors import DeviceError
+from common.messages import FINGERS
 from common.pty import Pty
 from services.tactile import protocol as p
 
 log = logging.getLogger(__name__)
 
-FINGERS = ("index", "middle", "ring", "thumb")
 DEFAULT_SCALE = 400.9  # counts per newton, OMD-20-SE-40N (blmc), all axes
 DEFAULT_CAPACITY = 40.0  # N per axis beyond which the simulated DAQ raises the overload bit
 OUT_LIMIT = 8192  # bytes queued when the host does not read; further frames are dropped
@@ -35,7 +36,7 @@ UNKNOWN_FRAME = b"\xaa\x01\x10\x00\x00\x21\x7f\x01\x02"
 ForceMap = Mapping[str | int, Sequence[float]]
 
 
-class SimulatorError(RuntimeError):
+class SimulatorError(DeviceError, RuntimeError):
     """The simulator cannot do what was asked (e.g. disconnect an fd it does not own)."""
 
 
@@ -100,8 +101,6 @@ class OptoForceSimulator:
         self._bad_checksums = 0
         self._lose = 0
         self._backlog = 0
-        self._script: list[tuple[float, ForceMap]] = []
-        self._script_start = 0.0
         self._commands = p.CommandParser()
         self._out = bytearray()
         self.frames_sent = 0
@@ -164,12 +163,6 @@ class OptoForceSimulator:
         """Raise sensor-error code (1 not detected, 2 failure, 4 temperature; 0 clears)."""
         with self._lock:
             self._sensor_error[self._channel(finger)] = code
-
-    def play(self, script: Sequence[tuple[float, ForceMap]]) -> None:
-        """Apply ``[(t_seconds, forces), ...]`` as time passes from now (replaces a script)."""
-        with self._lock:
-            self._script = sorted(script, key=lambda item: item[0])
-            self._script_start = time.monotonic()
 
     def inject_garbage(self, data: bytes | int) -> None:
         """Send ``data`` (or that many random bytes) between two frames."""
@@ -443,17 +436,10 @@ class OptoForceSimulator:
         errors = dict(enumerate(self._sensor_error))
         return p.encode_status(overload, errors)
 
-    def _apply_script_locked(self) -> None:
-        elapsed = time.monotonic() - self._script_start
-        while self._script and self._script[0][0] <= elapsed:
-            _, forces = self._script.pop(0)
-            self._set_forces_locked(forces)
-
     def _emit(self, n: int) -> None:
         with self._lock:
             if self._unplugged or (self._fd is None and self._client is None):
                 return
-            self._apply_script_locked()
             step = self.counter_step or p.speed_code(self._config.speed)
             status = self._status_locked()
             n, self._backlog = n + self._backlog, 0

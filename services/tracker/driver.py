@@ -20,6 +20,7 @@ import numpy as np
 import serial
 from scipy.spatial.transform import Rotation
 
+from common.errors import DeviceError
 from services.tracker import protocol as proto
 
 log = logging.getLogger(__name__)
@@ -28,7 +29,7 @@ FORMATS = ("ascii", "binary")
 ORIENTATIONS = ("quaternion", "euler")
 
 
-class TrackerError(Exception):
+class TrackerError(DeviceError):
     """Base of the tracker driver's errors."""
 
 

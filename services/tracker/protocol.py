@@ -16,6 +16,8 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
+from common import errors
+
 CR = b"\r"
 CRLF = b"\r\n"
 STATIONS = (1, 2, 3, 4)
@@ -28,7 +30,7 @@ SPACE, CRLF_ITEM, POSITION, EULER, XCOS, YCOS, ZCOS, QUATERNION = 0, 1, 2, 4, 5,
 EXTENDED = 50
 
 
-class ProtocolError(ValueError):
+class ProtocolError(errors.ProtocolError):
     """A command or output list the protocol cannot express."""
 
 

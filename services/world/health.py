@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 import zenoh
 
 from common.client import decode_payload
+from common.errors import LinkError
 from common.keys import Keys
 
 if TYPE_CHECKING:
@@ -50,7 +51,7 @@ UNUSABLE = ("outside_valid_region", "no_data")
 MAX_UNUSABLE = 0.5
 
 
-class ServiceDied(RuntimeError):
+class ServiceDied(LinkError):
     """A process of the rig exited."""
 
 

@@ -286,10 +286,3 @@ def _stats(values: list[float]) -> dict[str, float | None]:
         return {"mean": None, "std": None}
     arr = np.asarray(values, dtype=np.float64)
     return {"mean": float(arr.mean()), "std": float(arr.std())}
-
-
-def wait_for_stop(stop: threading.Event) -> Callable[[float], bool]:
-    def wait(seconds: float) -> bool:
-        return stop.wait(seconds)
-
-    return wait

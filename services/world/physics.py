@@ -17,9 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.geometry import invert
 from common.kinematics import HandModel, SensorMount, mount_matrices
 from common.messages import FINGERS
-from services.quality.contacts import invert
 from services.world.scenario import SceneObject
 
 

@@ -11,9 +11,10 @@ import numpy as np
 import yaml
 from scipy.spatial.transform import Rotation
 
+from common.errors import ConfigError
+from common.geometry import transform_of
 from common.kinematics import HandModel, SensorMount, default_mounts, mounts_from_config
 from common.messages import FINGERS
-from services.quality.config import transform_of
 from services.world.geometry import Shape
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -28,7 +29,7 @@ PROBE_RADIUS = 0.002  # m
 PROBE_MU = 0.1
 
 
-class ScenarioError(ValueError):
+class ScenarioError(ConfigError):
     """A scenario file that cannot be used; the text names the field."""
 
 

@@ -144,7 +144,7 @@ def report(
     interrupted: bool,
 ) -> tuple[list[dict[str, Any]], int]:  # fmt: skip
     """Print and write the table; one sentence per invalid grasp naming its log; the exit code."""
-    from services.quality import evaluate
+    from services.quality.core import evaluate
 
     scenario = operator.scenario
     records = [r for r in operator.records if r.metrics or r.complete or r.problems or not interrupted]

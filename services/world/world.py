@@ -23,10 +23,10 @@ import numpy as np
 import zenoh
 from scipy.spatial.transform import Rotation
 
+from common.geometry import transform_of
 from common.messages import FINGERS, MessageError, unpack_map
 from common.service import Service, ServiceConfig
 from services.hand.simulator import SlcanSimulator
-from services.quality.config import transform_of
 from services.tactile.simulator import OptoForceSimulator
 from services.tracker.simulator import FastrakSimulator
 from services.world.physics import ContactWorld

@@ -1,4 +1,5 @@
-"""The numba settings shared by the compiled quality core (``wrenches``, ``faces``, ``search``, ``lrw``).
+"""The numba settings shared by the compiled quality core (``wrenches``, ``pyramid_faces``,
+``facet_search``, ``inner_hull``, ``lrw``).
 
 No fastmath, so every result is IEEE arithmetic in the order written; the GIL is released, so the
 quality service's other threads (queries, status) keep running while a grasp is scored. Small helpers are plain
@@ -6,8 +7,8 @@ kernels too: LLVM inlines them into their callers, and numba's own inlining (``i
 measured slower while it made the first compile up to twice as long. Helpers that allocate
 nothing are ``leaf`` kernels, without reference counting (see ``leaf``).
 
-Compiled code is cached on first use, in a directory named after a hash of this package's sources
-and the numba version. numba checks only a function's own file, while a compiled caller also
+Compiled code is cached on first use, in a directory named after a hash of the core's sources (this
+folder, not the service's) and the numba version. numba checks only a function's own file, while a compiled caller also
 holds the code of what it calls and the constants it read (``tolerances.py``): a change to any
 file here must recompile everything, never run stale code.
 """
@@ -22,7 +23,8 @@ from pathlib import Path
 import numba
 from numba import njit
 
-_HERE = Path(__file__).resolve().parent
+#: the folder whose sources make the cache key: the core alone, so editing the service recompiles nothing
+SOURCES = Path(__file__).resolve().parent
 
 
 def cache_dir(sources: Path, base: Path) -> Path:
@@ -45,7 +47,7 @@ def _use_cache_dir(path: Path) -> None:
     numba.config.CACHE_DIR = str(path)  # type: ignore[attr-defined]  # NUMBA_CACHE_DIR, set late
 
 
-_use_cache_dir(cache_dir(_HERE, Path(os.environ.get("NUMBA_CACHE_DIR") or _HERE / "__pycache__")))
+_use_cache_dir(cache_dir(SOURCES, Path(os.environ.get("NUMBA_CACHE_DIR") or SOURCES / "__pycache__")))
 
 kernel = njit(cache=True, error_model="numpy", nogil=True)
 #: For helpers that allocate nothing: compiled without numba's reference counting (its private

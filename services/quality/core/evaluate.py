@@ -31,7 +31,7 @@ _TOP_KEYS = {"mu", "edges", "rho", "reference", "contacts", "measures", "uncerta
 _CONTACT_KEYS = {"position", "force", "normal", "tangent"}
 
 
-class GraspInputError(ValueError):
+class GraspInputError(QualityError):
     """A grasp description is malformed; ``field`` names the offending field (e.g. contacts[1].force)."""
 
     def __init__(self, field: str, problem: str) -> None:

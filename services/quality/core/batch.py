@@ -14,7 +14,7 @@ from typing import cast
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from . import hull
+from . import inner_hull
 from .jit import kernel
 from .lrw import RETRIED, SEARCHED_Q, SEARCHED_Q_SUM, VALUES, _core, wanted_bits
 from .tolerances import ZERO_FORCE_REL
@@ -196,7 +196,7 @@ def batch_quality(
     tan = np.ascontiguousarray(tan)
 
     raw = np.full((size, 2, 4), np.nan)
-    args = (pos, axes, tan, weights, counts, rows, mus, int(m), float(rho), ref, wanted, hull.MAX_POINTS)
+    args = (pos, axes, tan, weights, counts, rows, mus, int(m), float(rho), ref, wanted, inner_hull.MAX_POINTS)
     if workers == 1 or size < 2:
         _run(*args, 0, size, raw)
     else:  # chunks small enough that a slow grasp does not leave a worker idle

@@ -14,7 +14,7 @@ conv(0, F_0..F_{m-1}) in f-space, with v = maps_i^T u, so phi = maps_i x:
   and 3 lifted directions. Tests: vertex j: v.(F_j - F_{j+-1}) >= 0 and v.F_j >= 0; edge: the
   same at its two ends; polygon: v.e1 >= 0.
 
-Packed layout (see ``search.search``): dirs (n, 3, K, 3, D) by contact, face dimension - 1 and
+Packed layout (see ``facet_search.search``): dirs (n, 3, K, 3, D) by contact, face dimension - 1 and
 option; funcs (n, 3, K, 3, D); counts (n, 3); points (n, 3, K, D), a point of each face, for the
 search's value bound (Minkowski only: the union's bound needs none).
 """

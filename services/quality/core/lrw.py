@@ -4,10 +4,10 @@ Both rest on the support function h(u) = sum_i s_i max(0, max_j u.w_ij) of P = s
 s_n C_n (C_i = conv(0, w_i1..w_im)): h(u) >= Q for every unit u, with equality at the normal of
 the nearest facet. Two exact methods find that minimum:
 
-* the expanding inner hull (``hull.py``, the default): conv of support points inside P, grown at
+* the expanding inner hull (``inner_hull.py``, the default): conv of support points inside P, grown at
   its nearest facet until that facet is one of P's; the union GWS is the same with one summand
   holding every scaled primitive;
-* the facet-candidate search (``search.py``, where a check of the hull fails, or with
+* the facet-candidate search (``facet_search.py``, where a check of the hull fails, or with
   ``method="search"``): every facet of P is a sum of faces of the C_i whose directions span 5
   dimensions, so its normal is orthogonal to five face directions; the search generates those
   normals, keeps the ones whose faces support their pyramids there, and takes the least h. The
@@ -25,9 +25,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import hull, search
-from .faces import assignments, minkowski_faces, union_faces
+from common.errors import QualityError
+
+from . import facet_search, inner_hull
 from .jit import kernel
+from .pyramid_faces import assignments, minkowski_faces, union_faces
 from .tolerances import CANDIDATE_REL, FORCE_CLOSURE_REL, RANK_REL, VALID_REL
 from .wrenches import Array, as_rows, forces_of, frames_of, maps_of, wrenches_of
 
@@ -40,14 +42,10 @@ SEARCH_FIRST_PREFIXES = 16
 #: the values asked of ``_core``, as bits: Q_LRW (Minkowski sum), Q'_LRW (union)
 WANT_Q, WANT_Q_SUM = 1, 2
 #: how a case's values were found, as bits of ``_core``'s ``fallbacks``: the hull was retried at
-#: ``hull.RETRY_EPS_REL``; the Minkowski value, the union value came from the search after the
+#: ``inner_hull.RETRY_EPS_REL``; the Minkowski value, the union value came from the search after the
 #: hull failed (the search that gives small grasps' Minkowski values first is no fallback)
 RETRIED, SEARCHED_Q, SEARCHED_Q_SUM = 1, 2, 4
 VALUES = ("q_lrw", "q_lrw_sum")
-
-
-class QualityError(ValueError):
-    """A value could not be computed: the hull's checks failed and the search is out of reach."""
 
 
 @dataclass(frozen=True)
@@ -80,12 +78,12 @@ class GraspQuality:
 
 @kernel
 def _run_search(faces, mode, extra, points, weights, best):
-    """Every face assignment of the packed ``faces`` (faces.py) through ``search.search``."""
+    """Every face assignment of the packed ``faces`` (pyramid_faces.py) through ``facet_search.search``."""
     dirs, funcs, counts, face_points = faces
     lev_c, lev_d, lev_n = assignments(dirs.shape[0], dirs.shape[4] - 1)
-    search.search(
+    facet_search.search(
         dirs, funcs, counts, face_points, lev_c, lev_d, lev_n, extra, mode, points, weights,
-        VALID_REL, CANDIDATE_REL, search.SLACK, best,
+        VALID_REL, CANDIDATE_REL, facet_search.SLACK, best,
     )  # fmt: skip
 
 
@@ -190,13 +188,13 @@ def _union_case(union, wrenches: Array, scales: Array) -> float:
     extra[0, 6] = 1.0  # t >= 0: the facet lies on the far side of the origin
     best = np.full(1, np.inf)
     faces = (scaled, tests, kept, face_points[:k])
-    _run_search(faces, search.UNION, extra, points, np.ones((1, k)), best)
+    _run_search(faces, facet_search.UNION, extra, points, np.ones((1, k)), best)
     return best[0]
 
 
 @kernel
 def _union_points(wrenches: Array, scales: Array) -> Array:
-    """The union GWS as a single summand for ``hull.expand``: s_i w_ij of every contact with
+    """The union GWS as a single summand for ``inner_hull.expand``: s_i w_ij of every contact with
     s_i > 0, shape (1, k m, 6)."""
     n, m = wrenches.shape[0], wrenches.shape[1]
     k = 0
@@ -215,15 +213,15 @@ def _union_points(wrenches: Array, scales: Array) -> Array:
 
 @kernel
 def _hull(w, s, threshold, max_points, fallbacks, c):
-    """``hull.expand``, retried once at ``hull.RETRY_EPS_REL`` when it fails (marking ``RETRIED``
+    """``inner_hull.expand``, retried once at ``inner_hull.RETRY_EPS_REL`` when it fails (marking ``RETRIED``
     in fallbacks[c]): the retry costs what the first try did, the search it spares up to
     (2m)^(n-2) times more. max_points 0: FAILED at once (the search alone)."""
     if max_points <= 0:
-        return hull.FAILED, 0.0
-    status, value, _ = hull.expand(w, s, threshold, max_points, hull.EPS_REL)
-    if status == hull.FAILED:
+        return inner_hull.FAILED, 0.0
+    status, value, _ = inner_hull.expand(w, s, threshold, max_points, inner_hull.EPS_REL)
+    if status == inner_hull.FAILED:
         fallbacks[c] |= RETRIED
-        status, value, _ = hull.expand(w, s, threshold, max_points, hull.RETRY_EPS_REL)
+        status, value, _ = inner_hull.expand(w, s, threshold, max_points, inner_hull.RETRY_EPS_REL)
     return status, value
 
 
@@ -237,7 +235,7 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points,
     primitives of the contacts in the case span R^6 and min h > ``FORCE_CLOSURE_REL`` * scale, the
     scale being the largest weight times the largest primitive wrench norm. A case that is not
     force closure gets 0 for both values. The union values, and the Minkowski values where
-    (2m)^(n-2) > ``SEARCH_FIRST_PREFIXES``, come from the expanding hull (``hull.py``, at most
+    (2m)^(n-2) > ``SEARCH_FIRST_PREFIXES``, come from the expanding hull (``inner_hull.py``, at most
     ``max_points`` points; 0: not used) unless one of its checks fails twice (``_hull``); the
     facet-candidate search gives the rest, for up to ``SEARCH_MAX_CONTACTS`` contacts. A case
     whose value needed the search beyond that is unresolved (its values are left 0).
@@ -279,18 +277,18 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points,
             status, value = _hull(
                 _union_points(wrenches, weights[c]), np.ones(1), threshold[c], max_points, fallbacks, c
             )
-            union[c] = 1 if status == hull.DONE else 2
-            if status == hull.DONE:
+            union[c] = 1 if status == inner_hull.DONE else 2
+            if status == inner_hull.DONE:
                 closed[c], q_sum[c] = True, value
                 continue
-            if status == hull.OPEN:
+            if status == inner_hull.OPEN:
                 continue
         if hull_first:
             status, value = _hull(wrenches, weights[c], threshold[c], max_points, fallbacks, c)
-            if status == hull.DONE:
+            if status == inner_hull.DONE:
                 closed[c], q[c] = True, value
                 continue
-            if status == hull.OPEN:
+            if status == inner_hull.OPEN:
                 continue
         if n > SEARCH_MAX_CONTACTS:
             unresolved[c] = True
@@ -301,7 +299,7 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points,
         cases = np.array(searched)
         best = np.full(len(searched), np.inf)
         faces = minkowski_faces(maps, forces, frames)
-        _run_search(faces, search.MINKOWSKI, np.zeros((0, 6)), wrenches, weights[cases], best)
+        _run_search(faces, facet_search.MINKOWSKI, np.zeros((0, 6)), wrenches, weights[cases], best)
         for a in range(len(searched)):
             c = cases[a]
             if hull_first:
@@ -312,10 +310,10 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points,
     for c in range(ncase):
         if not closed[c] or not wanted & WANT_Q_SUM or union[c] == 1:
             continue
-        status, value = hull.FAILED, 0.0
+        status, value = inner_hull.FAILED, 0.0
         if union[c] == 0:  # the hull is the faster for the union at every size measured
             status, value = _hull(_union_points(wrenches, weights[c]), np.ones(1), 0.0, max_points, fallbacks, c)
-        if status == hull.DONE:
+        if status == inner_hull.DONE:
             q_sum[c] = value
         elif n > SEARCH_MAX_CONTACTS:
             unresolved[c], closed[c], q[c], q_sum[c] = True, False, 0.0, 0.0
@@ -394,7 +392,7 @@ def grasp_quality(
         weights[1] = np.asarray(magnitudes, dtype=np.float64).reshape(n)
     q, q_sum, closed, unresolved, _ = _core(
         points, as_rows(axes, n), as_rows(tangents, n), float(mu), int(m), float(rho), np.ascontiguousarray(ref),
-        weights, hull.MAX_POINTS if method == "hull" else 0, wanted,
+        weights, inner_hull.MAX_POINTS if method == "hull" else 0, wanted,
     )  # fmt: skip
     if unresolved.any():
         what = "the expanding hull failed for this grasp and the" if method == "hull" else "the"

@@ -18,7 +18,7 @@ and faces outwards. Each new facet is checked against its six vertices (``FIT_RE
 must close (each new 4-face shared by exactly two new facets), and points, facets and repairs are
 capped. When a check fails the result is FAILED; the caller retries once with a coarser
 visibility tolerance (``RETRY_EPS_REL``) and only then uses the facet-candidate search
-(``search.py``), which is exact in every case but grows as (2m)^(n-2).
+(``facet_search.py``), which is exact in every case but grows as (2m)^(n-2).
 
 Near the answer many points of S lie on one facet of P (a facet of a Minkowski sum is a sum of
 faces, with many vertices), so they are coplanar to rounding. Heights within ``EPS_REL`` count as
@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import search
+from . import facet_search
 from .jit import kernel, leaf
 
 DONE, OPEN, FAILED = 0, 1, 2  # Q found; the origin is not strictly inside; a check failed
@@ -184,7 +184,7 @@ def _simplex_plane(pts: np.ndarray, verts: np.ndarray, other: int, out: np.ndarr
         for t in range(6):
             v[t] = pts[verts[k], t] - pts[verts[0], t]
         _orthogonalise(basis, k - 1, v)
-    search._complete(basis, 5)
+    facet_search._complete(basis, 5)
     d = side = 0.0
     for t in range(6):
         d += basis[5, t] * pts[verts[0], t]

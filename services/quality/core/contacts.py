@@ -16,39 +16,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from common.geometry import invert, pose_matrix
 from common.kinematics import HandModel, SensorMount, default_mounts, mount_matrices
 from common.messages import FINGERS
-from services.quality.jit import kernel
 
-
-def pose_matrix(position: Sequence[float] | np.ndarray, orientation_wxyz: Sequence[float] | np.ndarray) -> np.ndarray:
-    """4x4 homogeneous transform from a position and a [w, x, y, z] quaternion (normalised here).
-
-    The rotation matrix is written out: scipy's ``Rotation.from_quat(...).as_matrix()`` gives the
-    same (a test compares them) but takes 0.03 ms, on a path that runs for each new pose at 1 kHz.
-    ValueError for a zero or non-finite quaternion, as scipy raises.
-    """
-    q = np.asarray(orientation_wxyz, dtype=np.float64)
-    norm = float(np.sqrt(q @ q))
-    if not (np.isfinite(norm) and norm > 0.0):
-        raise ValueError(f"orientation: expected a non-zero finite quaternion, got {q.tolist()}")
-    w, x, y, z = (q / norm).tolist()
-    out = np.eye(4)
-    out[:3, :3] = (
-        (1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)),
-        (2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)),
-        (2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)),
-    )
-    out[:3, 3] = position
-    return out
-
-
-def invert(transform: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    rot = transform[:3, :3].T
-    out[:3, :3] = rot
-    out[:3, 3] = -rot @ transform[:3, 3]
-    return out
+from .jit import kernel
 
 
 def _latest(cache: dict[bytes, np.ndarray], key: bytes, compute: Callable[[], np.ndarray]) -> np.ndarray:

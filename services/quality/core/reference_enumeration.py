@@ -1,4 +1,5 @@
-"""Brute-force reference (tests and bench only): the (m+1)^n Minkowski points and Qhull, as the paper."""
+"""Brute-force enumeration of the (m+1)^n Minkowski points with Qhull, as the paper does: the reference
+that the exact routes are tested against, and the points behind the GWS volumes (``measures``)."""
 
 from __future__ import annotations
 

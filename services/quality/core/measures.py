@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
-from .enumerate import minkowski_points
+from .reference_enumeration import minkowski_points
 from .tolerances import RANK_REL
 from .wrenches import Array, wrench_maps
 

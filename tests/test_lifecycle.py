@@ -1,0 +1,75 @@
+"""The shared device skeleton (common/lifecycle.py): backoff, deadlines, closing, counted drops."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import pytest
+
+from common.lifecycle import Backoff, Closeable, Deadline, Drops
+
+
+def test_backoff_doubles_to_its_cap_and_resets() -> None:
+    backoff = Backoff(0.1, 0.5)
+    assert [backoff.failed() for _ in range(5)] == [0.1, 0.2, 0.4, 0.5, 0.5]
+    backoff.reset()
+    assert backoff.delay == 0.1
+    with pytest.raises(ValueError, match="initial <= maximum"):
+        Backoff(1.0, 0.5)
+    with pytest.raises(ValueError):
+        Backoff(0.0, 1.0)
+
+
+def test_backoff_schedule_books_one_delay_ahead() -> None:
+    backoff = Backoff(0.2, 1.0)
+    assert backoff.due()  # nothing booked yet: try now
+    before = time.monotonic()
+    at = backoff.schedule()
+    assert before + 0.2 <= at <= time.monotonic() + 0.2
+    assert not backoff.due() and backoff.next_attempt == at
+    assert backoff.delay == 0.4
+
+
+def test_deadline_counts_down_and_never_goes_negative() -> None:
+    deadline = Deadline(0.05)
+    assert 0.0 < deadline.left() <= 0.05 and not deadline.expired()
+    time.sleep(0.06)
+    assert deadline.expired() and deadline.left() == 0.0
+
+
+def test_closeable_closes_on_an_exception_too() -> None:
+    class Thing(Closeable):
+        closed = 0
+
+        def close(self) -> None:
+            self.closed += 1
+
+    thing = Thing()
+    with pytest.raises(RuntimeError), thing as entered:
+        assert entered is thing
+        raise RuntimeError("boom")
+    assert thing.closed == 1
+
+
+def test_drops_count_by_n_and_log_once_per_burst(caplog: pytest.LogCaptureFixture) -> None:
+    drops = Drops(logging.getLogger("test.drops"), every=60.0)
+    with caplog.at_level(logging.WARNING, logger="test.drops"):
+        drops.drop("garbled", "first", n=3)
+        drops.drop("garbled", "second")
+        drops.drop("late", "other reason")
+    assert drops["garbled"] == 4 and drops["late"] == 1 and drops.total() == 5
+    assert drops.snapshot() == {"garbled": 4, "late": 1}
+    lines = [r.getMessage() for r in caplog.records]
+    assert lines == ["dropped (garbled, 3 so far): first", "dropped (late, 1 so far): other reason"]
+
+
+def test_drops_are_exact_across_threads() -> None:
+    drops = Drops(logging.getLogger("test.drops"), every=60.0)
+    workers = [threading.Thread(target=lambda: [drops.drop("x") for _ in range(2000)]) for _ in range(4)]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join(timeout=10)
+    assert drops["x"] == 8000
