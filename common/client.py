@@ -5,13 +5,13 @@ from __future__ import annotations
 import contextlib
 import json
 from collections.abc import Callable
-from types import TracebackType
 from typing import Any
 
 import zenoh
 
 from common.errors import LinkError
 from common.keys import ALIVE_ANY_RIG, Keys
+from common.lifecycle import Closeable
 from common.messages import ENCODING, MessageError, Metrics, pack, unpack_map
 from common.session import ZenohOptions, open_session, resolve
 from common.settings import rig_name
@@ -73,7 +73,7 @@ def rig_hint(session: zenoh.Session, rig: str, timeout: float = 1.0) -> str:
     return f"; rig {rig!r} has no services up, rigs that do: {', '.join(others)} (give --rig or GRASPQ_RIG)"
 
 
-class Client:
+class Client(Closeable):
     """``with Client(rig="default", connect=["tcp/host:7447"]) as c: c.latest()``.
 
     Settings resolve as for every graspq command: an argument, then the environment
@@ -171,11 +171,3 @@ class Client:
             sub.undeclare()
         self._subscribers.clear()
         self._session.close()
-
-    def __enter__(self) -> Client:
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()

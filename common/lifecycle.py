@@ -81,8 +81,8 @@ class Closeable:
 
 
 class Drops:
-    """Thread-safe counts of dropped inputs by reason, logged at most once per ``every`` seconds per
-    reason with the running count (one line per burst, never one per message)."""
+    """Thread-safe counts by reason, with logging at most once per ``every`` seconds per reason and
+    the running count in each line (one line per burst, never one per message)."""
 
     def __init__(self, logger: logging.Logger, every: float = 1.0) -> None:
         self._log, self._every = logger, every
@@ -90,17 +90,30 @@ class Drops:
         self.counts: Counter[str] = Counter()
         self._logged: dict[str, float] = {}
 
-    def drop(self, reason: str, detail: str = "", n: int = 1, logger: logging.Logger | None = None) -> None:
-        """Count ``n`` drops under ``reason``; log ``detail`` unless this reason logged lately."""
-        now = time.monotonic()
+    def count(self, reason: str, n: int = 1) -> int:
+        """Count ``n`` under ``reason`` without logging; returns the new total."""
         with self._lock:
             self.counts[reason] += n
-            count = self.counts[reason]
-            quiet = now - self._logged.get(reason, -1e9) < self._every
-            if not quiet:
-                self._logged[reason] = now
-        if not quiet:
-            (logger or self._log).warning("dropped (%s, %d so far): %s", reason, count, detail)
+            return self.counts[reason]
+
+    def drop(self, reason: str, detail: str = "", n: int = 1, logger: logging.Logger | None = None) -> None:
+        """Count ``n`` dropped inputs under ``reason``; log ``detail`` unless this reason logged lately."""
+        total = self.count(reason, n)
+        if self._due(reason):
+            (logger or self._log).warning("dropped (%s, %d so far): %s", reason, total, detail)
+
+    def warn(self, reason: str, text: str) -> None:
+        """Log ``text`` with the count of ``reason`` so far, unless this reason logged lately."""
+        if self._due(reason):
+            self._log.warning("%s (%s: %d so far)", text, reason, self[reason])
+
+    def _due(self, reason: str) -> bool:
+        now = time.monotonic()
+        with self._lock:
+            if now - self._logged.get(reason, -1e9) < self._every:
+                return False
+            self._logged[reason] = now
+            return True
 
     def __getitem__(self, reason: str) -> int:
         with self._lock:

@@ -7,10 +7,11 @@ import os
 import pty
 import termios
 import tty
-from types import TracebackType
+
+from common.lifecycle import Closeable
 
 
-class Pty:
+class Pty(Closeable):
     """A pty pair in raw mode; the simulator owns ``master`` (an fd), the driver opens ``path``.
 
     The slave end is kept open by this object too, so the driver can close and reopen
@@ -36,14 +37,3 @@ class Pty:
     @property
     def closed(self) -> bool:
         return self._closed
-
-    def __enter__(self) -> Pty:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()

@@ -13,12 +13,13 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from types import FrameType, TracebackType
+from types import FrameType
 from typing import Any, TypeVar
 
 import zenoh
 
 from common.keys import Keys
+from common.lifecycle import Closeable, Drops
 from common.messages import ENCODING, VERSION, Message, pack
 from common.session import ZenohOptions, add_zenoh_args, open_session, zenoh_options
 from common.settings import rig_name
@@ -47,8 +48,7 @@ class Counters:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._counts: Counter[str] = Counter()
-        self._dropped: Counter[str] = Counter()
-        self._last_warn: dict[str, float] = {}
+        self._drops = Drops(log)
 
     def inc(self, name: str, n: int = 1) -> None:
         with self._lock:
@@ -56,34 +56,25 @@ class Counters:
 
     def drop(self, reason: str, detail: str = "", logger: logging.Logger | None = None, n: int = 1) -> None:
         """Count ``n`` dropped inputs; log at most once a second per reason (one line per burst)."""
-        now = time.monotonic()
-        with self._lock:
-            self._dropped[reason] += n
-            count = self._dropped[reason]
-            quiet = now - self._last_warn.get(reason, -1e9) < 1.0
-            if not quiet:
-                self._last_warn[reason] = now
-        if not quiet:
-            (logger or log).warning("dropped (%s, %d so far): %s", reason, count, detail)
+        self._drops.drop(reason, detail, n, logger)
 
     def get(self, name: str) -> int:
         with self._lock:
             return self._counts[name]
 
     def dropped(self, reason: str | None = None) -> int:
-        with self._lock:
-            return sum(self._dropped.values()) if reason is None else self._dropped[reason]
+        return self._drops.total() if reason is None else self._drops[reason]
 
     def snapshot(self) -> dict[str, Any]:
         with self._lock:
             out: dict[str, Any] = dict(self._counts)
-            out.setdefault("received", 0)
-            out.setdefault("published", 0)
-            out["dropped"] = dict(self._dropped)
-            return out
+        out.setdefault("received", 0)
+        out.setdefault("published", 0)
+        out["dropped"] = self._drops.snapshot()
+        return out
 
 
-class Service:
+class Service(Closeable):
     """One running graspq service: a context manager owning its Zenoh session.
 
     On enter it opens the session (retrying until the router answers), declares the liveliness
@@ -124,14 +115,6 @@ class Service:
             ", ".join(self.config.zenoh.endpoints()) or "no endpoints",
         )
         return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     def close(self) -> None:
         self.stop.set()

@@ -23,6 +23,7 @@ from typing import Any
 import zenoh
 
 from common.errors import LinkError
+from common.lifecycle import Backoff
 
 log = logging.getLogger(__name__)
 
@@ -235,7 +236,7 @@ def open_session(
     max_backoff: float = 5.0,
 ) -> zenoh.Session:
     """Open a session; with ``retry`` keep trying (with backoff) until it opens or ``stop`` is set."""
-    backoff = 0.2
+    retry_delay = Backoff(0.2, max_backoff)
     make_config(options)  # a bad config file is a ValueError here, never a retry loop
     while True:
         try:
@@ -245,13 +246,13 @@ def open_session(
                 reason = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc)).strip()
                 where = ", ".join(options.endpoints()) or "the network"
                 raise SessionError(f"cannot open a zenoh {options.mode} session to {where}: {reason}") from exc
+            delay = retry_delay.failed()
             log.warning(
                 "zenoh: cannot reach %s, retrying in %.1f s",
                 ", ".join(options.endpoints()) or "the network",
-                backoff,
+                delay,
             )
-            if stop is not None and stop.wait(backoff):
+            if stop is not None and stop.wait(delay):
                 raise SessionError("stopped before a zenoh session could be opened") from exc
             if stop is None:
-                time.sleep(backoff)
-            backoff = min(backoff * 2, max_backoff)
+                time.sleep(delay)

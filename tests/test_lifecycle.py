@@ -73,3 +73,12 @@ def test_drops_are_exact_across_threads() -> None:
     for w in workers:
         w.join(timeout=10)
     assert drops["x"] == 8000
+
+
+def test_warn_logs_the_running_count_once_per_burst(caplog: pytest.LogCaptureFixture) -> None:
+    drops = Drops(logging.getLogger("test.drops"), every=60.0)
+    with caplog.at_level(logging.WARNING, logger="test.drops"):
+        assert drops.count("fault") == 1 and drops.count("fault", 2) == 3
+        drops.warn("fault", "bus down")
+        drops.warn("fault", "bus still down")
+    assert [r.getMessage() for r in caplog.records] == ["bus down (fault: 3 so far)"]

@@ -169,7 +169,7 @@ def test_faults_are_counted_by_reason_and_the_stream_goes_on() -> None:
     # Bursts count once per burst; counter gaps count frames (3 bad-checksum + 2 lost frames).
     assert drops.count("resync") == drops.count("checksum") == drops.count("unknown_frame") == 1
     assert drops.count("counter_gap") == 5
-    assert driver.drops == {"resync": 1, "checksum": 1, "unknown_frame": 1, "counter_gap": 5}
+    assert driver.drops.snapshot() == {"resync": 1, "checksum": 1, "unknown_frame": 1, "counter_gap": 5}
 
 
 def test_backlog_is_reported_and_skipped_to_the_newest_frame() -> None:

@@ -128,5 +128,5 @@ def test_the_control_loop_runs_at_a_raised_priority(tmp_path: Path) -> None:
         assert os.getpriority(os.PRIO_PROCESS, hand.pid) == own + NICE["hand"] < own
         assert os.getpriority(os.PRIO_PROCESS, quality.pid) == own
     finally:
-        rig.stop()
+        rig.close()
     assert hand.poll() is not None and quality.poll() is not None

@@ -7,17 +7,16 @@ writes the hand's flash is never sent.
 
 from __future__ import annotations
 
-import collections
 import logging
 import time
 from dataclasses import dataclass, field
-from types import TracebackType
 from typing import Any
 
 import can
 import numpy as np
 
 from common.errors import DeviceError
+from common.lifecycle import Backoff, Closeable, Deadline, Drops
 
 from . import protocol as p
 
@@ -96,7 +95,7 @@ class _Assembly:
     raw: np.ndarray = field(default_factory=lambda: np.zeros(16, dtype=np.int64))
 
 
-class AllegroDriver:
+class AllegroDriver(Closeable):
     """Context manager driving one Allegro v4 hand at ``device_id`` on a python-can bus.
 
     ``read_set(timeout)`` returns complete position sets (paced by the hand's clock) and runs
@@ -137,8 +136,7 @@ class AllegroDriver:
         self.watchdog_s = watchdog_periods * period_ms / 1000.0
         self.reply_timeout = reply_timeout
         self.poll_interval = poll_interval
-        self._backoff_min, self._backoff_max = backoff
-        self._backoff = self._backoff_min
+        self._retry = Backoff(*backoff)
         self.bus_kwargs = dict(bus_kwargs or {})
         self._bus: can.BusABC | None = None
         self.state = "closed"
@@ -146,7 +144,8 @@ class AllegroDriver:
         self.info: HandInfo | None = None
         self.servo_on = False
         self.faults = 0
-        self.counts: collections.Counter[str] = collections.Counter()
+        self._drops = Drops(log, every=5.0)
+        self.counts = self._drops.counts  # read by the service; written by this driver's thread
         self._asm = _Assembly()
         self._seq = 0
         self._temps: np.ndarray | None = None
@@ -156,8 +155,6 @@ class AllegroDriver:
         self._grace = 0
         self._grace_end = 0.0
         self._next_poll = 0.0
-        self._next_reopen = 0.0
-        self._logged: dict[str, float] = {}
         self._closed = True
 
     # ------------------------------------------------------------ lifecycle
@@ -179,9 +176,8 @@ class AllegroDriver:
                 self.state = "closed"
                 raise
             self.state, self.detail = "degraded", str(exc)
-            self._warn("open_failed", f"hand start-up failed: {exc}; retrying")
-            self._next_reopen = time.monotonic() + self._backoff
-            self._backoff = min(self._backoff * 2, self._backoff_max)
+            self._drops.warn("open_failed", f"hand start-up failed: {exc}; retrying")
+            self._retry.schedule()
         except BaseException:
             self._safe_stop()
             self._closed = True
@@ -199,11 +195,6 @@ class AllegroDriver:
 
     def __enter__(self) -> AllegroDriver:
         return self.open() if self._closed else self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
 
     @property
     def is_open(self) -> bool:
@@ -318,17 +309,6 @@ class AllegroDriver:
 
     # ------------------------------------------------------------ decoding
 
-    def _warn(self, reason: str, text: str) -> None:
-        """Log once per burst (at most every 5 s per reason) with the running count."""
-        now = time.monotonic()
-        if now - self._logged.get(reason, -1e9) >= 5.0:
-            self._logged[reason] = now
-            log.warning("%s (%s: %d so far)", text, reason, self.counts[reason])
-
-    def _drop(self, reason: str, text: str) -> None:
-        self.counts[reason] += 1
-        self._warn(reason, text)
-
     def _classify(self, msg: can.Message) -> p.Record | None:
         """Decode one received frame, counting and dropping what is not for us."""
         self.counts["received"] += 1
@@ -336,12 +316,12 @@ class AllegroDriver:
             rec = p.decode_message(msg)
         except p.UnknownId as exc:
             if p.looks_like_v3(msg.arbitration_id):
-                self._drop("v3", f"frame with a v3 id 0x{msg.arbitration_id:03X}")
+                self._drops.drop("v3", f"frame with a v3 id 0x{msg.arbitration_id:03X}")
             else:
-                self._drop("unknown_id", str(exc))
+                self._drops.drop("unknown_id", str(exc))
             return None
         except p.Garbled as exc:
-            self._drop("garbled", str(exc))
+            self._drops.drop("garbled", str(exc))
             msg_id, device = p.split_id(msg.arbitration_id)
             if p.POSITION <= msg_id < p.POSITION + 4 and device == self.device_id:
                 self._break_set("a garbled position frame")
@@ -353,7 +333,7 @@ class AllegroDriver:
             self.counts["remote"] += 1
             return None
         if isinstance(rec, p.HOST_RECORDS) or not msg.is_rx:
-            self._drop("foreign", f"host command 0x{msg.arbitration_id:03X} from another program")
+            self._drops.drop("foreign", f"host command 0x{msg.arbitration_id:03X} from another program")
             return None
         if isinstance(rec, p.Temperature):
             if self._temps is None:
@@ -369,7 +349,7 @@ class AllegroDriver:
         """End the partial set: a frame of it was lost. Frames up to the next finger 0 are skipped."""
         asm = self._asm
         if not asm.skipping:
-            self._drop("incomplete_set", f"position set incomplete ({why})")
+            self._drops.drop("incomplete_set", f"position set incomplete ({why})")
         asm.next, asm.skipping = 0, True
 
     def _assemble(self, rec: p.Position) -> JointSet | None:
@@ -404,17 +384,17 @@ class AllegroDriver:
         trouble: faults are handled here (degraded, zero torque, reopen with backoff)."""
         if self._closed:
             raise DriverError("driver is closed")
-        deadline = time.monotonic() + timeout
+        deadline = Deadline(timeout)
         while True:
             now = time.monotonic()
             if self._bus is None:
-                if now >= self._next_reopen:
+                if now >= self._retry.next_attempt:
                     self._reopen()
                     continue
-                wait = min(deadline, self._next_reopen) - now
+                wait = min(deadline.at, self._retry.next_attempt) - now
                 if wait > 0:
                     time.sleep(wait)
-                if time.monotonic() >= deadline:
+                if deadline.expired():
                     return None
                 continue
             try:
@@ -436,7 +416,7 @@ class AllegroDriver:
                         self._fault("watchdog", f"no complete position set for {self.watchdog_s * 1000:.0f} ms")
                         continue
                 else:
-                    left = deadline - now
+                    left = deadline.at - now
                     if left <= 0:
                         return None
                     msg = self._recv(min(left, wd_left))
@@ -454,7 +434,7 @@ class AllegroDriver:
                 if js is not None:
                     self._last_set = time.monotonic()
                     self._grace = 0
-                    self._backoff = self._backoff_min
+                    self._retry.reset()
                     return js
 
     def send_torques(self, counts: np.ndarray) -> np.ndarray | None:
@@ -494,10 +474,9 @@ class AllegroDriver:
         self.counts[reason] += 1
         self.faults += 1
         self.state, self.detail = "degraded", text
-        self._warn(reason, f"hand fault: {text}; torque zeroed, servo off, reopening")
+        self._drops.warn(reason, f"hand fault: {text}; torque zeroed, servo off, reopening")
         self._safe_stop()
-        self._next_reopen = time.monotonic() + self._backoff
-        self._backoff = min(self._backoff * 2, self._backoff_max)
+        self._retry.schedule()
 
     def _reopen(self) -> None:
         self.counts["reopen"] += 1
@@ -506,11 +485,10 @@ class AllegroDriver:
             self._startup()
         except Exception as exc:
             self.state, self.detail = "degraded", f"reopen failed: {_describe(exc)}"
-            self._warn("reopen_failed", f"hand reopen failed: {exc}")
+            self._drops.warn("reopen_failed", f"hand reopen failed: {exc}")
             self.counts["reopen_failed"] += 1
             self._safe_stop()
-            self._next_reopen = time.monotonic() + self._backoff
-            self._backoff = min(self._backoff * 2, self._backoff_max)
+            self._retry.schedule()
             return
         log.info("hand bus reopened")
 

@@ -16,13 +16,14 @@ import threading
 import time
 import uuid
 from collections.abc import Callable
-from types import FrameType, TracebackType
+from types import FrameType
 from typing import Any
 
 import can
 import numpy as np
 
 from common.kinematics import LOWER, SAFETY_MARGIN, UPPER
+from common.lifecycle import Closeable
 
 from . import protocol as p
 
@@ -47,7 +48,7 @@ FAULT_C = 80.0
 Blocker = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
-class AllegroSimulator:
+class AllegroSimulator(Closeable):
     """Emulated v4 hand speaking on ``bus`` (or on a fresh ``virtual`` bus at ``channel``).
 
     Answers RTR requests (info, serial, positions, temperatures, status, IMU), streams the
@@ -135,11 +136,6 @@ class AllegroSimulator:
 
     def __enter__(self) -> AllegroSimulator:
         return self.start()
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
 
     # ------------------------------------------------------------ world-simulator hooks
 
@@ -387,7 +383,7 @@ class AllegroSimulator:
                         due[k] = now + ms / 1000.0
 
 
-class SlcanSimulator:
+class SlcanSimulator(Closeable):
     """An :class:`AllegroSimulator` behind an slcan adapter on a new pty: the driver opens ``path``
     with ``interface="slcan"``. Context manager; ``close()`` is idempotent and frees the pty."""
 
@@ -422,11 +418,6 @@ class SlcanSimulator:
 
     def __enter__(self) -> SlcanSimulator:
         return self.start()
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
 
 
 def _serve_slcan(args: argparse.Namespace) -> int:

@@ -19,12 +19,12 @@ import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from types import TracebackType
 from typing import Any
 
 import serial
 
 from common.errors import DeviceError
+from common.lifecycle import Backoff, Closeable, Deadline, Drops
 from common.messages import FINGERS
 from services.tactile import protocol as p
 
@@ -140,10 +140,10 @@ class _PortReader:
                 ser.flush()
         except (serial.SerialException, OSError) as exc:
             raise NotConnected(f"{self.spec.url}: write failed: {exc}") from exc
-        deadline = time.monotonic() + timeout
+        deadline = Deadline(timeout)
         with self._ack_cond:
             while self._acks == before:
-                left = deadline - time.monotonic()
+                left = deadline.left()
                 if left <= 0:
                     raise AckTimeout(f"{self.spec.url}: no ack to the config packet in {timeout} s")
                 self._ack_cond.wait(left)
@@ -158,7 +158,7 @@ class _PortReader:
 
     def _run(self) -> None:
         drv = self.driver
-        delay = drv.backoff[0]
+        retry = Backoff(*drv.backoff)
         while not drv._stop.is_set():
             try:
                 self._ser = serial.serial_for_url(
@@ -166,25 +166,22 @@ class _PortReader:
                 )
             except Exception as exc:  # SerialException, OSError, termios.error, ...: all mean "not yet"
                 self._set_state("waiting", f"cannot open {self.spec.url}: {exc}")
-                drv._stop.wait(delay)
-                delay = min(delay * 2, drv.backoff[1])
+                drv._stop.wait(retry.failed())
                 continue
             try:
                 self._configure()
-                delay = drv.backoff[0]
+                retry.reset()
                 self._read_loop()
+            except AckTimeout as exc:  # a TimeoutError, so an OSError: before the port errors
+                self._set_state("waiting", str(exc))
+                drv._stop.wait(retry.failed())
             except (serial.SerialException, OSError) as exc:
                 self.losses += 1
                 self._set_state("lost", f"{self.spec.url}: {exc}")
-            except AckTimeout as exc:
-                self._set_state("waiting", str(exc))
-                drv._stop.wait(delay)
-                delay = min(delay * 2, drv.backoff[1])
             except Exception:  # a bug must not end the reader: log it, reopen the port
                 log.exception("port %d: reader failed, reopening %s", self.index, self.spec.url)
                 self._set_state("lost", "reader error")
-                drv._stop.wait(delay)
-                delay = min(delay * 2, drv.backoff[1])
+                drv._stop.wait(retry.failed())
             finally:
                 self._connected.clear()
                 ser, self._ser = self._ser, None
@@ -207,8 +204,8 @@ class _PortReader:
             with self._write_lock:
                 ser.write(p.encode_config(config))
                 ser.flush()
-            deadline = time.monotonic() + drv.ack_timeout
-            while time.monotonic() < deadline and not drv._stop.is_set():
+            deadline = Deadline(drv.ack_timeout)
+            while not deadline.expired() and not drv._stop.is_set():
                 data = ser.read(ser.in_waiting or 1)
                 if any(isinstance(r, p.Ack) for r in self._parser.feed(data)):
                     if drv.query_serial:
@@ -225,8 +222,8 @@ class _PortReader:
         """Ask for the serial number (scales may be keyed by it); frames meanwhile are dropped."""
         with self._write_lock:
             ser.write(p.SERIAL_QUERY)
-        deadline = time.monotonic() + self.driver.serial_timeout
-        while time.monotonic() < deadline:
+        deadline = Deadline(self.driver.serial_timeout)
+        while not deadline.expired():
             for record in self._parser.feed(ser.read(ser.in_waiting or 1)):
                 if isinstance(record, p.SerialNumber):
                     self.serial_number = record.serial
@@ -300,7 +297,7 @@ class _PortReader:
                       frame.counts, frame.status, lost, raw)  # fmt: skip
 
 
-class OptoForceDriver:
+class OptoForceDriver(Closeable):
     """All configured DAQs; a context manager yielding :class:`Sample` objects via :meth:`read`.
 
     ``scales`` maps a finger name or a sensor serial to counts per newton (Fx, Fy, Fz); fingers
@@ -356,9 +353,7 @@ class OptoForceDriver:
         self.serial_timeout = serial_timeout
         self._on_drop = on_drop
         self._on_state_hook = on_state
-        self.drops: collections.Counter[str] = collections.Counter()
-        self._last_log: dict[str, float] = {}
-        self._drop_lock = threading.Lock()
+        self.drops = Drops(log)
         self._placeholder_warned: set[str] = set()
         self._stop = threading.Event()
         self._queue: collections.deque[Sample] = collections.deque()
@@ -398,14 +393,6 @@ class OptoForceDriver:
     def __enter__(self) -> OptoForceDriver:
         return self.open()
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
-
     # ---------------------------------------------------------------- data
 
     def read(self, timeout: float = 0.1) -> Sample | None:
@@ -426,8 +413,8 @@ class OptoForceDriver:
 
     def wait_connected(self, timeout: float) -> bool:
         """True once every port is open and acknowledged its config."""
-        deadline = time.monotonic() + timeout
-        return all(r.wait_connected(max(0.0, deadline - time.monotonic())) for r in self._readers)
+        deadline = Deadline(timeout)
+        return all(r.wait_connected(deadline.left()) for r in self._readers)
 
     def connected(self, port: int) -> bool:
         return self._readers[port].connected
@@ -533,18 +520,14 @@ class OptoForceDriver:
             self._cond.notify()
 
     def _drop(self, reason: str, detail: str) -> None:
-        with self._drop_lock:
-            self.drops[reason] += 1
-        if self._on_drop is not None:
-            try:
-                self._on_drop(reason, detail)
-            except Exception:  # a consumer's hook must not end a reader thread
-                log.exception("drop hook failed")
+        if self._on_drop is None:
+            self.drops.drop(reason, detail)
             return
-        now = time.monotonic()
-        if now - self._last_log.get(reason, -1e9) >= 1.0:  # once a second per reason
-            self._last_log[reason] = now
-            log.warning("dropped (%s, %d so far): %s", reason, self.drops[reason], detail)
+        self.drops.count(reason)  # the consumer's hook counts and logs it in its own words
+        try:
+            self._on_drop(reason, detail)
+        except Exception:  # a consumer's hook must not end a reader thread
+            log.exception("drop hook failed")
 
     def _on_state(self, index: int, state: str, detail: str) -> None:
         level = logging.WARNING if state in ("lost", "waiting") else logging.INFO

@@ -19,9 +19,9 @@ import tempfile
 import threading
 import time
 from collections.abc import Mapping, Sequence
-from types import TracebackType
 
 from common.errors import DeviceError
+from common.lifecycle import Closeable
 from common.messages import FINGERS
 from common.pty import Pty
 from services.tactile import protocol as p
@@ -40,7 +40,7 @@ class SimulatorError(DeviceError, RuntimeError):
     """The simulator cannot do what was asked (e.g. disconnect an fd it does not own)."""
 
 
-class OptoForceSimulator:
+class OptoForceSimulator(Closeable):
     """One simulated DAQ (1 or 4 channels of 3-axis sensors).
 
     Transport: ``transport="pty"`` (own pty; ``path``/``url`` is a stable symlink that survives
@@ -251,14 +251,6 @@ class OptoForceSimulator:
 
     def __enter__(self) -> OptoForceSimulator:
         return self.start()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     # ---------------------------------------------------------------- internals
 

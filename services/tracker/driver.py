@@ -13,7 +13,6 @@ import time
 from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from types import TracebackType
 from typing import Any
 
 import numpy as np
@@ -21,6 +20,7 @@ import serial
 from scipy.spatial.transform import Rotation
 
 from common.errors import DeviceError
+from common.lifecycle import Backoff, Closeable, Deadline
 from services.tracker import protocol as proto
 
 log = logging.getLogger(__name__)
@@ -122,7 +122,7 @@ class TrackerPose:
     bit_error: str | None = None  # the header's BIT error character, None when clear
 
 
-class FastrakDriver:
+class FastrakDriver(Closeable):
     """A Fastrak on a serial port: a context manager; ``read``/``poses`` give ``TrackerPose``s.
 
     ``stations`` are enabled (the others disabled) and read; ``hemisphere`` is sent to each.
@@ -176,8 +176,7 @@ class FastrakDriver:
         self._ser: serial.Serial | None = None
         self._io = threading.Lock()  # writes, open and close
         self._last_record = 0.0
-        self._retry_at = 0.0
-        self._delay = retry_initial
+        self._retry = Backoff(retry_initial, retry_max)
         self._outage: str | None = None
         self._closed = False
 
@@ -185,14 +184,6 @@ class FastrakDriver:
     def __enter__(self) -> FastrakDriver:
         self.open()
         return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     @property
     def connected(self) -> bool:
@@ -249,7 +240,7 @@ class FastrakDriver:
         with self._io:
             self._ser = ser
         self._last_record = time.monotonic()
-        self._delay = self.retry_initial
+        self._retry.reset()
         if self._outage is not None:
             log.info("tracker on %s resumed", self.port)
             self.counters["resumed"] += 1
@@ -266,9 +257,9 @@ class FastrakDriver:
     def _configure(self, ser: serial.Serial) -> None:
         """Stop output, drain, set units, lists, format, stations and hemisphere; check; go continuous."""
         self._send(ser, proto.stop_continuous())
-        deadline = time.monotonic() + 1.0
+        deadline = Deadline(1.0)
         quiet_since = time.monotonic()
-        while time.monotonic() < deadline and time.monotonic() - quiet_since < 0.05:
+        while not deadline.expired() and time.monotonic() - quiet_since < 0.05:
             if ser.read(4096):
                 quiet_since = time.monotonic()
         ser.reset_input_buffer()
@@ -282,8 +273,8 @@ class FastrakDriver:
         self._send(ser, proto.binary_format() if self.binary else proto.ascii_format())
         self._send(ser, proto.single_record())
         seen: set[int] = set()
-        deadline = time.monotonic() + 0.5
-        while time.monotonic() < deadline and seen != set(self.stations):
+        deadline = Deadline(0.5)
+        while not deadline.expired() and seen != set(self.stations):
             for rec in self.parser.feed(ser.read(max(1, ser.in_waiting))):
                 if isinstance(rec, proto.DataRecord):
                     seen.add(rec.station)
@@ -319,8 +310,7 @@ class FastrakDriver:
                 self.on_state("degraded", why)
         else:
             log.debug("tracker on %s still down: %s", self.port, why)
-        self._retry_at = time.monotonic() + self._delay
-        self._delay = min(self._delay * 2.0, self.retry_max)
+        self._retry.schedule()
 
     # reading -----------------------------------------------------------------------------
     def read(self, timeout: float = 0.1) -> list[TrackerPose]:
@@ -331,16 +321,16 @@ class FastrakDriver:
         """
         if self._closed:
             raise PortError("the driver is closed")
-        deadline = time.monotonic() + timeout
+        deadline = Deadline(timeout)
         if self._ser is None:
-            if time.monotonic() >= self._retry_at:
+            if self._retry.due():
                 self.counters["reconnect_attempts"] += 1
                 try:
                     self._connect()
                 except (PortError, NoResponse) as exc:
                     self._lost(str(exc))
             if self._ser is None:
-                time.sleep(max(0.0, min(deadline, self._retry_at) - time.monotonic()))
+                time.sleep(max(0.0, min(deadline.at, self._retry.next_attempt) - time.monotonic()))
                 return []
         ser = self._ser
         assert ser is not None
@@ -356,7 +346,7 @@ class FastrakDriver:
                 self._feed(data, out)
                 if out:
                     self._last_record = now
-            if out or now >= deadline:
+            if out or now >= deadline.at:
                 break
         if now - self._last_record > self.silence_timeout:
             self.counters["silences"] += 1

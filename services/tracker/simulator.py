@@ -21,12 +21,13 @@ import warnings
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from types import FrameType, TracebackType
+from types import FrameType
 
 import numpy as np
 import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
+from common.lifecycle import Closeable
 from common.pty import Pty
 from services.tracker import protocol as proto
 
@@ -60,7 +61,7 @@ class _Device:
     stations: dict[int, _Station] = field(default_factory=dict)
 
 
-class FastrakSimulator:
+class FastrakSimulator(Closeable):
     """A simulated Fastrak behind a pty master.
 
     Poses are set in the tracker (transmitter) frame, in metres, orientation [w, x, y, z]
@@ -148,14 +149,6 @@ class FastrakSimulator:
 
     def __enter__(self) -> FastrakSimulator:
         return self.start()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     # scripting API (thread-safe) ---------------------------------------------------------
     def set_pose(self, station: int, position_m: npt.ArrayLike, quat_wxyz: npt.ArrayLike) -> None:

@@ -20,6 +20,7 @@ from typing import IO, Any
 import yaml
 
 from common import security
+from common.lifecycle import Closeable, Deadline
 from services.world.scenario import Scenario
 
 log = logging.getLogger("graspq.up")
@@ -94,7 +95,7 @@ def quality_settings(scenario: Scenario) -> dict[str, Any]:
     }
 
 
-class Rig:
+class Rig(Closeable):
     """The processes of one simulated rig; a context manager that always ends them."""
 
     def __init__(self, scenario_path: str | None, scenario: Scenario, rig: str, port: int, logs: Path) -> None:
@@ -145,10 +146,10 @@ class Rig:
         ready = Path(self._tmp.name) / "devices.json"
         scenario_args = ["--scenario", self.scenario_path] if self.scenario_path else []
         self._spawn("world", "-m", "services.world", *self._common("world"), *scenario_args, "--ready-file", str(ready))
-        deadline = time.monotonic() + timeout
+        deadline = Deadline(timeout)
         while not ready.exists():
             self._check_alive()
-            if time.monotonic() > deadline:
+            if deadline.expired():
                 raise TimeoutError(f"the world simulator did not start within {timeout} s (see {self.logs})")
             time.sleep(0.05)
         devices = json.loads(ready.read_text())
@@ -185,7 +186,7 @@ class Rig:
         if proc.poll() is None:
             os.kill(proc.pid, sig)
 
-    def stop(self, timeout: float = 10.0) -> None:
+    def close(self, timeout: float = 10.0) -> None:
         """SIGTERM each process by PID, services before the world and the router; SIGKILL laggards."""
         order = ["quality", "tracker", "tactile", "hand", "world", "router"]
         for name in order:
@@ -204,9 +205,3 @@ class Rig:
             handle.close()
         self._files.clear()
         self._tmp.cleanup()
-
-    def __enter__(self) -> Rig:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()

@@ -29,6 +29,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from common.client import Client
 from common.keys import check_rig
+from common.lifecycle import Deadline
 from common.watch import Snapshot, render
 from services.world.health import Monitor, ServiceDied
 from services.world.operator import Operator, not_run, summarise
@@ -95,13 +96,13 @@ STALL_S = 1.0
 def wait_alive(client: Client, rig: Rig, stop: threading.Event, timeout: float = 300.0) -> None:
     """Until every service is up; the quality service first compiles its core when the cache is
     stale (about 40 s on a quiet host, minutes on a busy one)."""
-    deadline = time.monotonic() + timeout
+    deadline = Deadline(timeout)
     while not stop.is_set():
         died(rig)
         up = set(client.alive(timeout=1.0))
         if up >= set(SERVICES):
             return
-        if time.monotonic() > deadline:
+        if deadline.expired():
             raise TimeoutError(f"services not up within {timeout} s: missing {sorted(set(SERVICES) - up)}")
         stop.wait(0.2)
 
