@@ -2,7 +2,8 @@
 
 Precedence everywhere: a flag (or keyword argument), then the environment, then a file, then the
 default. The Zenoh settings follow the same order in ``common.session.resolve``. A file that is
-missing or cannot be read is one sentence naming it (a ValueError, exit code 2 at the command line).
+missing or cannot be read is one sentence naming it (a ConfigError, a ValueError; exit code 2 at the
+command line).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from typing import Any
 
 import yaml
 
+from common.errors import ConfigError
 from common.keys import check_rig
 
 DEFAULT_RIG = "default"
@@ -51,22 +53,22 @@ def load_yaml(path: str | Path, source: str = "--config", section: str | None = 
     """
     file = Path(path)
     if not file.is_file():
-        raise ValueError(f"{source} {path}: no such file")
+        raise ConfigError(f"{source} {path}: no such file")
     try:
         data = yaml.safe_load(file.read_text(encoding="utf-8"))
     except OSError as exc:
-        raise ValueError(f"{source} {path}: cannot be read ({exc.strerror or exc})") from None
+        raise ConfigError(f"{source} {path}: cannot be read ({exc.strerror or exc})") from None
     except UnicodeDecodeError:
-        raise ValueError(f"{source} {path}: not a text file") from None
+        raise ConfigError(f"{source} {path}: not a text file") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
         problem = getattr(exc, "problem", None) or "cannot be parsed"
-        raise ValueError(f"{source} {path}: not valid YAML: {problem}{where}") from None
+        raise ConfigError(f"{source} {path}: not valid YAML: {problem}{where}") from None
     if data is None:
         data = {}
     if not isinstance(data, dict):
-        raise ValueError(f"{source} {path}: must hold a mapping of settings, not a {type(data).__name__}")
+        raise ConfigError(f"{source} {path}: must hold a mapping of settings, not a {type(data).__name__}")
     if section is not None and isinstance(data.get(section), dict):
         data = data[section]
     return dict(data)

@@ -16,10 +16,10 @@ from typing import Any
 
 import msgpack
 import numpy as np
-import yaml
 
 from common.errors import ConfigError, ProtocolError
 from common.kinematics import LOWER, UPPER, SensorMount, default_mounts, mounts_from_config
+from common.settings import load_yaml
 
 from . import protocol as p
 from .driver import AllegroDriver, JointSet
@@ -70,14 +70,7 @@ def _vec16(value: Any, name: str) -> np.ndarray:
 def load_settings(path: str | Path | None = None) -> HandSettings:
     """Read the hand settings YAML (default config/hand.yaml). Poses are in degrees there."""
     path = Path(path) if path is not None else DEFAULT_POSES_FILE
-    try:
-        doc = yaml.safe_load(path.read_text()) or {}
-    except OSError as exc:
-        raise ConfigError(f"poses file {path}: cannot be read ({exc.strerror})") from exc
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"poses file {path}: not valid YAML") from exc
-    if not isinstance(doc, dict):
-        raise ConfigError(f"poses file {path}: must be a mapping")
+    doc = load_yaml(path, "poses file")
     poses_doc = doc.get("poses", {})
     if not isinstance(poses_doc, dict) or not poses_doc:
         raise ConfigError(f"poses file {path}: 'poses' must be a non-empty mapping")

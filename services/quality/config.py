@@ -6,8 +6,6 @@ import math
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from common.geometry import transform_of
 from common.kinematics import HandModel, mounts_from_config
 from services.quality.core.contacts import ContactModel
@@ -16,21 +14,6 @@ from services.quality.service import QualityConfig
 from services.quality.state import default_state_file
 
 SMOOTHING = ("none", "mean", "median")
-
-
-def load_yaml(path: str | None) -> dict[str, Any]:
-    if not path:
-        return {}
-    file = Path(path)
-    if not file.is_file():
-        raise ValueError(f"--config: no such file {path!r}")
-    try:
-        data = yaml.safe_load(file.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise ValueError(f"--config: {path} is not valid YAML ({exc})") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"--config: {path} must hold a mapping of settings")
-    return data
 
 
 def _number(data: dict[str, Any], name: str, default: float, low: float, prefix: str = "") -> float:

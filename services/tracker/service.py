@@ -11,10 +11,8 @@ import logging
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
-from pathlib import Path
 from typing import Any
 
-import yaml
 import zenoh
 
 from common.messages import ENCODING, Pose, pack
@@ -79,23 +77,6 @@ class TrackerConfig(ServiceConfig):
     @property
     def stations(self) -> tuple[int, ...]:
         return tuple(sorted({self.station, *self.receivers.values()}))
-
-
-def config_from_file(path: str | Path) -> dict[str, Any]:
-    """TrackerConfig fields from a YAML file (the ``tracker:`` section if present)."""
-    try:
-        text = Path(path).read_text()
-    except OSError as exc:
-        raise ValueError(f"--config: cannot read {str(path)!r} ({exc.strerror})") from None
-    try:
-        data = yaml.safe_load(text) or {}
-    except yaml.YAMLError as exc:
-        raise ValueError(f"--config: {str(path)!r} is not valid YAML ({exc.__class__.__name__})") from None
-    if isinstance(data, dict) and isinstance(data.get("tracker"), dict):
-        data = data["tracker"]
-    if not isinstance(data, dict):
-        raise ValueError(f"--config: {str(path)!r} must hold a mapping of tracker settings")
-    return fields_from_mapping(data)
 
 
 def fields_from_mapping(data: Mapping[str, Any]) -> dict[str, Any]:

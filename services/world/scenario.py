@@ -8,13 +8,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 from scipy.spatial.transform import Rotation
 
 from common.errors import ConfigError
 from common.geometry import transform_of
 from common.kinematics import HandModel, SensorMount, default_mounts, mounts_from_config
 from common.messages import FINGERS
+from common.settings import load_yaml
 from services.world.geometry import Shape
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -120,21 +120,16 @@ def _vec(value: Any, n: int, where: str) -> np.ndarray:
 
 
 def _poses() -> dict[str, list[float]]:
-    data = yaml.safe_load(HAND_POSES.read_text()) or {}
-    return dict(data.get("poses", {}))
+    return dict(load_yaml(HAND_POSES, "hand poses").get("poses", {}))
 
 
 def load(path: str | Path | None = None) -> Scenario:
     """Read and check a scenario file (default config/scenarios/paper.yaml)."""
     file = Path(path) if path else DEFAULT_SCENARIO
-    if not file.is_file():
-        raise ScenarioError(f"--scenario: no such file {str(file)!r}")
     try:
-        data = yaml.safe_load(file.read_text())
-    except yaml.YAMLError as exc:
-        raise ScenarioError(f"--scenario: {file} is not valid YAML ({exc})") from None
-    if not isinstance(data, dict):
-        raise ScenarioError(f"--scenario: {file} must hold a mapping")
+        data = load_yaml(file, "--scenario")
+    except ConfigError as exc:
+        raise ScenarioError(str(exc)) from None
     return parse(data, name=file.stem)
 
 
