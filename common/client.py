@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import json
 from collections.abc import Callable
 from typing import Any
 
@@ -12,7 +11,7 @@ import zenoh
 from common.errors import LinkError
 from common.keys import ALIVE_ANY_RIG, Keys
 from common.lifecycle import Closeable
-from common.messages import ENCODING, MessageError, Metrics, pack, unpack_map
+from common.messages import ENCODING, MessageError, Metrics, decode_payload, pack
 from common.session import ZenohOptions, open_session, resolve
 from common.settings import rig_name
 
@@ -21,16 +20,14 @@ class QueryError(LinkError):
     """A query got an error reply, or no reply in time."""
 
 
-def decode_payload(payload: zenoh.ZBytes, encoding: zenoh.Encoding | None) -> Any:
-    """A reply payload as Python data: msgpack or JSON by its encoding, else text."""
+def decode_reply(payload: zenoh.ZBytes, encoding: zenoh.Encoding | None) -> Any:
+    """A reply payload as Python data: msgpack or JSON by its encoding, else msgpack if it is, else text."""
     raw = payload.to_bytes()
     kind = str(encoding) if encoding is not None else ""
-    if kind.startswith(ENCODING):
-        return unpack_map(raw)
-    if kind.startswith("application/json"):
-        return json.loads(raw)
+    if kind.startswith((ENCODING, "application/json")):
+        return decode_payload(raw, kind)[0]
     try:
-        return unpack_map(raw)
+        return decode_payload(raw, ENCODING)[0]
     except MessageError:
         return raw.decode(errors="replace")
 
@@ -44,7 +41,7 @@ def get(session: zenoh.Session, selector: str, payload: Any = None, timeout: flo
     out = []
     for reply in session.get(selector, **kwargs):
         if reply.ok is not None:
-            out.append(decode_payload(reply.ok.payload, reply.ok.encoding))
+            out.append(decode_reply(reply.ok.payload, reply.ok.encoding))
         else:
             reason = reply.err.payload.to_string() if reply.err is not None else "error"
             raise QueryError(f"{selector}: {reason}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -15,6 +16,8 @@ VERSION = 1
 ENCODING = "application/msgpack"
 FINGERS = ("index", "middle", "ring", "thumb")
 N_JOINTS = 16
+#: nesting levels accepted in a payload a person or script sends (a grasp needs 3)
+MAX_DEPTH = 32
 _SEQUENCES = (list, tuple)
 _NUMBERS = {int, float}  # exact types: bool, a subclass of int, is refused
 _UNIT_QUAT_TOL = 1e-3  # |q| may differ from 1 by this much (float32 wire formats, rounding)
@@ -29,15 +32,57 @@ def pack(obj: Mapping[str, Any]) -> bytes:
     return msgpack.packb(obj, use_bin_type=True)
 
 
-def unpack_map(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
-    """Decode msgpack bytes to a map, raising MessageError for garbage or a non-map."""
+def _unpack(payload: bytes | bytearray | memoryview) -> Any:
     try:
-        obj = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
+        return msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types for garbage
         raise MessageError(f"payload: not msgpack ({exc.__class__.__name__})") from exc
+
+
+def unpack_map(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
+    """Decode msgpack bytes to a map, raising MessageError for garbage or a non-map."""
+    obj = _unpack(payload)
     if not isinstance(obj, dict):
         raise MessageError(f"payload: expected a msgpack map, got {type(obj).__name__}")
     return obj
+
+
+def decode_payload(raw: bytes, encoding: str, cap: int | None = None, *, map_only: bool = True) -> tuple[Any, bool]:
+    """JSON or msgpack (by ``encoding``: ``application/msgpack``, else JSON) of at most ``cap``
+    bytes, nested at most MAX_DEPTH deep, maps keyed by text; and whether it was JSON. msgpack must
+    be a map unless ``map_only`` is off. The one decoder of every payload a person or script sends;
+    MessageError (a ValueError) gives the reason."""
+    if cap is not None and len(raw) > cap:
+        raise MessageError(f"payload: {len(raw)} bytes is over the {cap}-byte limit")
+    if encoding.startswith("application/msgpack"):
+        obj, as_json = (unpack_map(raw) if map_only else _unpack(raw)), False
+    else:
+        try:
+            obj, as_json = json.loads(raw), True
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise MessageError(f"payload: not JSON ({exc})") from None
+        except RecursionError:
+            raise MessageError(f"payload: nested too deep (more than {MAX_DEPTH} levels)") from None
+    check_plain(obj)
+    return obj, as_json
+
+
+def check_plain(obj: Any) -> None:
+    """MessageError unless ``obj`` nests at most MAX_DEPTH levels and every map key is text (msgpack
+    also allows bytes keys, which the field checks would compare with text). Iterative: a deep
+    payload must not reach the recursion limit here either."""
+    stack: list[tuple[Any, int]] = [(obj, 0)]
+    while stack:
+        item, depth = stack.pop()
+        if depth > MAX_DEPTH:
+            raise MessageError(f"payload: nested too deep (more than {MAX_DEPTH} levels)")
+        if isinstance(item, dict):
+            for key, value in item.items():
+                if not isinstance(key, str):
+                    raise MessageError(f"payload: map keys must be text, got {type(key).__name__}")
+                stack.append((value, depth + 1))
+        elif isinstance(item, list | tuple):
+            stack.extend((value, depth + 1) for value in item)
 
 
 def number(value: Any, name: str) -> float:

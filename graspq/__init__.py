@@ -11,31 +11,17 @@ The public face for scripts and other labs' code; everything here keeps its name
 """
 
 from common.client import Client, QueryError
-from common.errors import ConfigError, DeviceError, GraspqError, LinkError, ProtocolError, QualityError
-from services.quality.core import (
-    MEASURES,
-    CaseQuality,
-    GraspInputError,
-    GraspQuality,
-    batch_quality,
-    evaluate,
-    grasp_quality,
-)
+from common.errors import ConfigError, DeviceError, GraspqError, LinkError, ProtocolError
+from services.quality import core
+from services.quality.core import *  # noqa: F403  (evaluate, grasp_quality, batch_quality, their types)
 
 __all__ = [
-    "MEASURES",
-    "CaseQuality",
     "Client",
     "ConfigError",
     "DeviceError",
-    "GraspInputError",
-    "GraspQuality",
     "GraspqError",
     "LinkError",
     "ProtocolError",
-    "QualityError",
     "QueryError",
-    "batch_quality",
-    "evaluate",
-    "grasp_quality",
+    *core.__all__,
 ]

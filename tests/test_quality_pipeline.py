@@ -10,14 +10,14 @@ import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
 from common.geometry import invert, pose_matrix, slerp
-from common.messages import Forces, MessageError, Metrics, pack
+from common.messages import MAX_DEPTH, Forces, MessageError, Metrics, decode_payload, pack
 from common.sync import STEP_RUN, LateRun, PoseBuffer, StampBounds, StreamBuffer
 from services.quality.__main__ import main as quality_main
 from services.quality.config import build_config
 from services.quality.core.contacts import ContactModel, contacts
 from services.quality.history import MetricsRing, parse_history_parameters
 from services.quality.params import QualityParams, Unservable
-from services.quality.service import MAX_DEPTH, decode_payload, next_sample, next_slot
+from services.quality.service import next_sample, next_slot
 from services.quality.state import default_state_file, load_params, save_params
 
 pytestmark = pytest.mark.core  # scores grasps: needs the compiled core (conftest)

@@ -6,7 +6,6 @@ The hand has no position command in firmware, so one PD step runs per complete p
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 from collections.abc import Mapping
@@ -14,11 +13,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import msgpack
 import numpy as np
 
 from common.errors import ConfigError, ProtocolError
 from common.kinematics import LOWER, UPPER, SensorMount, default_mounts, mounts_from_config
+from common.messages import ENCODING, MessageError, decode_payload
 from common.settings import load_yaml
 
 from . import protocol as p
@@ -120,15 +119,14 @@ def _decode_payload(payload: bytes | str) -> Any:
     if text is not None and text.strip() and "".join(text.split()).isprintable():
         text = text.strip()
         try:
-            return json.loads(text)
-        except RecursionError:
-            raise TargetError("payload: JSON nested too deep") from None
-        except ValueError:
-            return text
+            return decode_payload(text.encode(), "application/json")[0]
+        except MessageError as exc:
+            if text[0] in "[{":  # meant as JSON: say what is wrong with it
+                raise TargetError(str(exc)) from None
+            return text  # a word such as a pose name
     try:
-        return msgpack.unpackb(payload, raw=False, strict_map_key=False)
-    except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as exc:
-        # TypeError: a map with an unhashable key (a list), which Python cannot hold
+        return decode_payload(payload, ENCODING, map_only=False)[0]
+    except MessageError as exc:
         raise TargetError("payload is neither msgpack, JSON nor UTF-8 text") from exc
 
 

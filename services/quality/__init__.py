@@ -1,23 +1,6 @@
 """The quality service and, in ``core``, the grasp-quality library it runs (Q_LRW, Q'_LRW, measures)."""
 
-from .core import (
-    MEASURES,
-    CaseQuality,
-    GraspInputError,
-    GraspQuality,
-    QualityError,
-    batch_quality,
-    evaluate,
-    grasp_quality,
-)
+from . import core
+from .core import *  # noqa: F403  (the core's public names, as they are there)
 
-__all__ = [
-    "MEASURES",
-    "CaseQuality",
-    "GraspInputError",
-    "GraspQuality",
-    "QualityError",
-    "batch_quality",
-    "evaluate",
-    "grasp_quality",
-]
+__all__ = core.__all__

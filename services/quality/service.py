@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from common.messages import ENCODING, FINGERS, Forces, Joints, MessageError, Pose, pack, unpack_map
+from common.messages import ENCODING, FINGERS, Forces, Joints, MessageError, Pose, decode_payload, pack
 from common.service import Service, ServiceConfig
 from common.sync import LateRun, PoseBuffer, StampBounds, StreamBuffer
 from services.quality.core.contacts import Contact, ContactModel, contacts
@@ -35,7 +35,6 @@ WATCH_PERIOD = 0.1  # s between checks for silent streams
 #: sets failing in a row (or for a second) that make the state ``error``: one odd set is a bad
 #: sample, a run of them is the params or the rig
 FAIL_RUN = 10
-MAX_DEPTH = 32  # nesting levels accepted in a query's payload (a grasp needs 3)
 
 
 @dataclass
@@ -68,45 +67,6 @@ def decode_request(query: zenoh.Query, cap: int) -> tuple[Any, bool]:
         raise ValueError("payload: missing (send a grasp description)")
     encoding = str(query.encoding) if query.encoding is not None else ""
     return decode_payload(query.payload.to_bytes(), encoding, cap)
-
-
-def decode_payload(raw: bytes, encoding: str, cap: int) -> tuple[Any, bool]:
-    """JSON or msgpack (by ``encoding``) of at most ``cap`` bytes, nested at most MAX_DEPTH deep,
-    maps keyed by text; and whether it was JSON. ValueError gives the reason."""
-    if len(raw) > cap:
-        raise ValueError(f"payload: {len(raw)} bytes is over the {cap}-byte limit")
-    if encoding.startswith("application/msgpack"):
-        try:
-            obj, as_json = unpack_map(raw), False
-        except MessageError as exc:
-            raise ValueError(str(exc)) from None
-    else:
-        try:
-            obj, as_json = json.loads(raw), True
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ValueError(f"payload: not JSON ({exc})") from None
-        except RecursionError:
-            raise ValueError(f"payload: nested more than {MAX_DEPTH} levels deep") from None
-    check_plain(obj)
-    return obj, as_json
-
-
-def check_plain(obj: Any) -> None:
-    """ValueError unless ``obj`` nests at most MAX_DEPTH levels and every map key is text (msgpack
-    also allows bytes keys, which the field checks would compare with text). Iterative: a deep
-    payload must not reach the recursion limit here either."""
-    stack: list[tuple[Any, int]] = [(obj, 0)]
-    while stack:
-        item, depth = stack.pop()
-        if depth > MAX_DEPTH:
-            raise ValueError(f"payload: nested more than {MAX_DEPTH} levels deep")
-        if isinstance(item, dict):
-            for key, value in item.items():
-                if not isinstance(key, str):
-                    raise ValueError(f"payload: map keys must be text, got {type(key).__name__}")
-                stack.append((value, depth + 1))
-        elif isinstance(item, list | tuple):
-            stack.extend((value, depth + 1) for value in item)
 
 
 def next_sample(pending: deque[Forces], interval: float) -> tuple[Forces | None, int]:

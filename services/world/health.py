@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 
 import zenoh
 
-from common.client import decode_payload
+from common.client import decode_reply
 from common.errors import LinkError
 from common.keys import Keys
 
@@ -184,7 +184,7 @@ class Monitor:
         if reply.ok is None:
             return
         try:
-            status = decode_payload(reply.ok.payload, reply.ok.encoding)
+            status = decode_reply(reply.ok.payload, reply.ok.encoding)
             if isinstance(status, dict) and isinstance(status.get("service"), str):
                 with self._poll_lock:
                     self._check(status, time.monotonic())

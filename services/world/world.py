@@ -24,7 +24,7 @@ import zenoh
 from scipy.spatial.transform import Rotation
 
 from common.geometry import transform_of
-from common.messages import FINGERS, MessageError, unpack_map
+from common.messages import FINGERS, MessageError, decode_payload
 from common.service import Service, ServiceConfig
 from services.hand.simulator import SlcanSimulator
 from services.tactile.simulator import OptoForceSimulator
@@ -73,9 +73,9 @@ def parse_scene(payload: bytes, encoding: str, scenario: Scenario) -> tuple[str 
     """``{"object": name, "position": [..], "orientation": [w,x,y,z]}`` (object in palm), or
     ``{"object": null}`` to empty the hand."""
     try:
-        data = unpack_map(payload) if encoding.startswith("application/msgpack") else json.loads(payload)
-    except (MessageError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-        raise ValueError(f"scene: not a msgpack or JSON map ({type(exc).__name__})") from None
+        data, _ = decode_payload(payload, encoding)
+    except MessageError as exc:
+        raise ValueError(f"scene: {exc}") from None
     if not isinstance(data, dict) or "object" not in data:
         raise ValueError("scene: expected {object, position, orientation}")
     name = data["object"]
