@@ -34,7 +34,8 @@ def pose_matrix(position: Sequence[float] | np.ndarray, orientation_wxyz: Sequen
     """4x4 homogeneous transform from a position and a [w, x, y, z] quaternion (normalised here).
 
     The rotation matrix is written out: scipy's ``Rotation.from_quat(...).as_matrix()`` gives the
-    same (a test compares them) but takes 0.03 ms, on a path that runs for each new pose at 1 kHz.
+    same (a test compares them) at several times the cost, on a path that runs for each new pose
+    at 1 kHz (docs/performance.md).
     ValueError for a zero or non-finite quaternion, as scipy raises.
     """
     q = np.asarray(orientation_wxyz, dtype=np.float64)
@@ -82,8 +83,8 @@ def transform_of(entry: Any, name: str) -> np.ndarray:
 def slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
     """The unit quaternion [w, x, y, z] a fraction s of the way from q0 to q1 along the shorter arc.
 
-    The same rotation as scipy's ``Slerp`` (a test compares them), which takes about 0.2 ms a call
-    (a fifth of a 1 kHz sample's budget; profiled in the quality service); written with floats,
+    The same rotation as scipy's ``Slerp`` (a test compares them), which costs a large part of a
+    1 kHz sample's budget (docs/performance.md); written with floats,
     as numpy's calls on 4-vectors also cost more than the arithmetic. With phi the angle between
     the 4-vectors, q = (sin((1 - s) phi) q0 + sin(s phi) q1) / sin(phi), written with
     sin(x) / x so that nearly equal rotations lose nothing.

@@ -159,7 +159,7 @@ class Service(Closeable):
     def publisher(self, key: str, *, drop: bool = False) -> zenoh.Publisher:
         """A msgpack publisher; ``drop`` lets a congested stream lose its oldest samples. Express:
         each sample is sent at once rather than batched (the streams are small and latency-bound;
-        the pipeline bench measured a 0.03-0.14 ms lower p50 in three paired runs)."""
+        docs/performance.md)."""
         congestion = zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK
         encoding = zenoh.Encoding(ENCODING)
         pub = self.session.declare_publisher(key, encoding=encoding, congestion_control=congestion, express=True)

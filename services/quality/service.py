@@ -504,15 +504,16 @@ class QualityPipeline:
         self.svc.counters.drop("band_error", f"{type(exc).__name__}: {exc}"[:200], self.svc.log)
 
     def _map_of(self, params: QualityParams) -> dict[str, Any]:
-        """params.to_map(), made again only when the params change (asdict took 0.05 ms a set)."""
+        """params.to_map(), made again only when the params change (``asdict`` is costly at 1 kHz;
+        docs/performance.md)."""
         if self._params_map[0] is not params:
             self._params_map = (params, params.to_map())
         return self._params_map[1]
 
     def run(self) -> None:
         """Score sets on a worker thread until the service stops; this thread watches for silent
-        streams. One worker: a second one measured slower on a 2-core machine that also runs the
-        publishers and the router."""
+        streams. One worker: a second one was slower on a 2-core machine that also runs the
+        publishers and the router (docs/performance.md)."""
         self._metrics_pub = self.svc.publisher(self.svc.keys.metrics)
         self._worker = threading.Thread(target=self._work, name="quality-worker", daemon=True)
         self._worker.start()

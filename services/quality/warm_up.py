@@ -1,5 +1,5 @@
-"""Compile the quality core ahead of use (about 40 s in a fresh checkout, then cached in
-``services/quality/__pycache__``): ``python -m services.quality.warm_up``. ``make run`` runs it before
+"""Compile the quality core ahead of use (under a minute in a fresh checkout, then cached in
+``services/quality/core/__pycache__``): ``python -m services.quality.warm_up``. ``make run`` runs it before
 the rig starts, the quality service before it announces itself, the tests before the first test."""
 
 from __future__ import annotations

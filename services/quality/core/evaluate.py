@@ -24,8 +24,8 @@ from .wrenches import primitive_wrenches, pyramid_forces, pyramid_frames, wrench
 MEASURES = ("sigma_min", "volume", "isotropy")
 #: the hull's cost hardly grows with the edges, but the fallback search's grows as (2 edges)^(n-2)
 MAX_EDGES = 64
-#: the ``volume`` measure runs Qhull on the (edges + 1)^contacts Minkowski points (4 contacts,
-#: m = 8: 6,561 points, about 5 s a case); beyond this a request would take minutes or more
+#: the ``volume`` measure runs Qhull on the (edges + 1)^contacts Minkowski points (seconds a case
+#: at 4 contacts, m = 8; docs/performance.md); beyond this a request would take minutes or more
 MAX_VOLUME_POINTS = 20_000
 _TOP_KEYS = {"mu", "edges", "rho", "reference", "contacts", "measures", "uncertainty"}
 _CONTACT_KEYS = {"position", "force", "normal", "tangent"}

@@ -4,7 +4,7 @@
 No fastmath, so every result is IEEE arithmetic in the order written; the GIL is released, so the
 quality service's other threads (queries, status) keep running while a grasp is scored. Small helpers are plain
 kernels too: LLVM inlines them into their callers, and numba's own inlining (``inline="always"``)
-measured slower while it made the first compile up to twice as long. Helpers that allocate
+was slower and made the first compile longer (docs/performance.md). Helpers that allocate
 nothing are ``leaf`` kernels, without reference counting (see ``leaf``).
 
 Compiled code is cached on first use, in a directory named after a hash of the core's sources (this
@@ -52,6 +52,7 @@ _use_cache_dir(cache_dir(SOURCES, Path(os.environ.get("NUMBA_CACHE_DIR") or SOUR
 kernel = njit(cache=True, error_model="numpy", nogil=True)
 #: For helpers that allocate nothing: compiled without numba's reference counting (its private
 #: ``_nrt`` option), so a call no longer increments and decrements every array argument with an
-#: atomic instruction. Those were a tenth of the search's time, also after LLVM inlined the helper.
+#: atomic instruction. Those were a visible part of the search's time, also after LLVM inlined
+#: the helper (docs/performance.md).
 #: A numba without the option fails on import, in every test, not silently.
 leaf = njit(cache=True, error_model="numpy", nogil=True, _nrt=False)  # type: ignore[call-overload]

@@ -36,8 +36,8 @@ from .wrenches import Array, as_rows, forces_of, frames_of, maps_of, wrenches_of
 #: the fallback search grows as (2m)^(n-2): beyond this many contacts it is not attempted
 SEARCH_MAX_CONTACTS = 6
 #: the Minkowski value comes from the search first where (2m)^(n-2) is at most this (up to 3
-#: contacts with m <= 8), where it measured 1.1-3x faster than the hull and steadier; the hull
-#: is faster from 4 contacts or m = 12 on, and for the union at every size
+#: contacts with m <= 8), where it is faster than the hull and steadier; the hull is faster from
+#: 4 contacts or m = 12 on, and for the union at every size (docs/performance.md)
 SEARCH_FIRST_PREFIXES = 16
 #: the values asked of ``_core``, as bits: Q_LRW (Minkowski sum), Q'_LRW (union)
 WANT_Q, WANT_Q_SUM = 1, 2
