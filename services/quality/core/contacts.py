@@ -40,8 +40,8 @@ def _sensor_frames(
     """``base @ HandModel.distal_frames(q) @ mounts`` for one joint vector (16,), compiled: the numpy
     version, written for batches, is slow for one vector (docs/performance.md), and the joints
     change at every force sample that falls between two joint samples. Same formulas: each joint's
-    origin times its Rodrigues rotation, I + sin(a) K + (1 - cos(a)) K^2, chained finger by finger (products written out:
-    numba's ``@`` calls BLAS, slow on 4x4)."""
+    origin times its Rodrigues rotation, I + sin(a) K + (1 - cos(a)) K^2, chained finger by finger
+    (products written out: numba's ``@`` calls BLAS, slow on 4x4)."""
     out = np.empty((4, 4, 4))
     rot = np.empty((3, 3))
     local = np.zeros((4, 4))
