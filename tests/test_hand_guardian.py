@@ -117,3 +117,27 @@ def test_a_service_that_does_not_stop_is_killed_and_the_hand_zeroed(router: str,
             assert gone(service)
         assert not hand.sim.servo_on and not np.any(hand.sim.torques())
         assert f"did not stop within {STOP_TIMEOUT_S:.0f} s" in guardian.output()
+
+
+def test_a_hung_service_is_killed_and_the_hand_zeroed(router: str, hand: SlcanSimulator) -> None:
+    """A service that stops beating without dying (here: stopped by SIGSTOP, as a deadlock would
+    leave it) squeezes on unless the guardian acts: it kills it after the hang timeout."""
+    args = ["--interface", "slcan", "--channel", hand.path, "--watchdog-periods", "50", "--hang-timeout", "1"]
+    with Proc("-m", "services.hand", *args, "--connect", router, "--rig", RIG) as guardian:
+        service = start_squeezing(router, guardian, hand)
+        with reaped(service):
+            os.kill(service, signal.SIGSTOP)
+            took = time_to_zero(hand, timeout=15)
+            assert guardian.popen.wait(15) == 128 + signal.SIGKILL
+            assert gone(service)
+        assert hand.sim.periods == (0, 0, 0, 0)
+        assert "no heartbeat for" in guardian.output() and "hung" in guardian.output()
+    assert took >= 1.0  # not before the timeout: a busy loop is not a hung one
+    print(f"torque zero {took * 1000:.0f} ms after the service stopped (hang timeout 1 s)")
+
+
+def test_the_hang_timeout_is_checked() -> None:
+    done = Proc("-m", "services.hand", "--sim", "--hang-timeout", "0.1")
+    with done:
+        code = done.popen.wait(30)
+    assert code == 2 and "--hang-timeout: must be 0 (never) or 0.5..60 s, got 0.1" in done.output()

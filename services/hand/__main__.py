@@ -36,7 +36,14 @@ def parser() -> argparse.ArgumentParser:
         action="store_true",
         help="run in this process, without the guardian that zeroes the hand when the service dies",
     )
+    ap.add_argument(
+        "--hang-timeout",
+        type=float,
+        metavar="S",
+        help="the guardian kills the service and zeroes the hand when its control loop is silent S s (2; 0: never)",
+    )
     ap.add_argument("--guarded-by", type=int, metavar="PID", help=argparse.SUPPRESS)  # set by the guardian
+    ap.add_argument("--heartbeat-fd", type=int, metavar="FD", help=argparse.SUPPRESS)  # set by the guardian
     add_common_args(ap)
     return ap
 
@@ -55,6 +62,8 @@ def build(args: argparse.Namespace) -> HandConfig:
         ("watchdog_periods", "watchdog_periods"),
         ("command_rate", "command_rate_hz"),
         ("guarded_by", "guarded_by"),
+        ("heartbeat_fd", "heartbeat_fd"),
+        ("hang_timeout", "hang_timeout_s"),
     ):
         value = getattr(args, flag)
         if value is not None:

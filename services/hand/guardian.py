@@ -7,7 +7,9 @@ and, when the child ends for any reason, opens the same bus and sends the docume
 (zero torques, servo off, period 0), then exits with the child's code (it does not restart it:
 whatever ended the service may still be there, so a restart is the supervisor's call). The child
 gets SIGTERM when the guardian dies (PR_SET_PDEATHSIG) and then stops cleanly, zeroing the hand
-itself. Linux only (prctl); docs/hand.md has the measured times.
+itself. A service that hangs without dying is treated as dead: its control loop beats on a pipe
+(:mod:`services.hand.heartbeat`), and after ``hang_timeout_s`` without a beat the guardian kills
+it with SIGKILL and zeroes the hand. Linux only (prctl); docs/hand.md has the measured times.
 """
 
 from __future__ import annotations
@@ -17,10 +19,12 @@ import ctypes
 import importlib
 import logging
 import os
+import select
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from types import FrameType
 
@@ -98,6 +102,28 @@ def _preload(interface: str) -> None:
             importlib.import_module(backend[0])
 
 
+def _watch(
+    child: subprocess.Popen[bytes], beats: int, hang_timeout: float, stopping: Callable[[], bool]
+) -> float | None:
+    """Wait until the service ends (EOF on ``beats``, at once) or falls silent: after its first
+    beat, ``hang_timeout`` s without one (0: never), unless a stop is under way. Kills a silent
+    service with SIGKILL and returns how long it was silent; None when it ended by itself."""
+    last: float | None = None  # no beat yet: starting up, the hand not yet commanded
+    while child.poll() is None:
+        ready, _, _ = select.select([beats], [], [], 0.1)
+        now = time.monotonic()
+        if ready:
+            if not os.read(beats, 4096):
+                return None  # the write end closed: the service is gone
+            last = now
+        elif hang_timeout > 0 and last is not None and not stopping() and now - last > hang_timeout:
+            log.error("hand service (pid %d): no heartbeat for %.1f s; killing it", child.pid, now - last)
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(child.pid, signal.SIGKILL)
+            return now - last
+    return None
+
+
 def run(config: HandConfig, argv: list[str]) -> int:
     """Run the hand service (``argv``) as a child until it ends; zero the hand; return its code
     (128 + N when signal N ended it)."""
@@ -106,8 +132,11 @@ def run(config: HandConfig, argv: list[str]) -> int:
     child: subprocess.Popen[bytes] | None = None
     asked: list[int] = []  # signals received before the child existed
     killed_late = False
+    stopping = False  # a stop was passed on: the service is winding down, no beats expected
 
     def forward(signum: int, frame: FrameType | None) -> None:
+        nonlocal stopping
+        stopping = True
         sig = signal.SIGTERM if signum == signal.SIGHUP else signum
         if child is None:
             asked.append(sig)
@@ -128,14 +157,19 @@ def run(config: HandConfig, argv: list[str]) -> int:
     try:
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(x for x in (str(ROOT), env.get("PYTHONPATH", "")) if x)
+        beats, beat_end = os.pipe()
         cmd = [sys.executable, "-m", "services.hand", *argv, "--guarded-by", str(os.getpid())]
+        cmd += ["--heartbeat-fd", str(beat_end)]
         # its own session: a terminal's Ctrl-C or hang-up, or a kill of this process group,
         # reaches the guardian, which stops the service in order
-        child = subprocess.Popen(cmd, env=env, start_new_session=True)
+        child = subprocess.Popen(cmd, env=env, start_new_session=True, pass_fds=(beat_end,))
+        os.close(beat_end)  # the service holds the only write end: its death is EOF here
         log.info("guardian %d: hand service started (pid %d)", os.getpid(), child.pid)
         if asked:
             forward(asked[-1], None)
-        code = child.wait()  # a blocking waitpid: returns the moment the service ends
+        hung = _watch(child, beats, config.hang_timeout_s, lambda: stopping)
+        code = child.wait()
+        os.close(beats)
         signal.setitimer(signal.ITIMER_REAL, 0)
     finally:
         for sig, handler in old.items():
@@ -144,6 +178,8 @@ def run(config: HandConfig, argv: list[str]) -> int:
     how = f"was killed by {signal.Signals(-code).name}" if code < 0 else f"exited with code {code}"
     if killed_late:
         how += f" (it did not stop within {STOP_TIMEOUT_S:.0f} s)"
+    if hung is not None:
+        how += f" (its control loop was silent for {hung:.1f} s: hung)"
     if took is None:
         log.log(logging.INFO if code == 0 else logging.ERROR, "hand service (pid %d) %s", child.pid, how)
     else:

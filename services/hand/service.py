@@ -18,6 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import can
 import numpy as np
 import zenoh
 
@@ -27,11 +28,13 @@ from common.service import Service, ServiceConfig
 
 from .control import MAX_PAYLOAD, HandControl, TargetError, load_settings, parse_servo
 from .driver import AllegroDriver, JointSet
+from .heartbeat import HANG_TIMEOUT_S, Heartbeat
 from .simulator import AllegroSimulator
 
 log = logging.getLogger(__name__)
 
-INTERFACES = ("socketcan", "pcan", "kvaser", "slcan", "virtual", "vector", "ixxat", "gs_usb", "usb2can")
+#: python-can's own list of backends, less udp_multicast: graspq never sends UDP multicast
+INTERFACES = tuple(sorted(can.interfaces.VALID_INTERFACES - {"udp_multicast"}))
 #: driver counters that are dropped frames (reported under "dropped" with these reasons)
 DROP_REASONS = ("unknown_id", "garbled", "v3", "foreign", "incomplete_set", "remote", "other_device")
 _BOOKKEEPING_S = 0.25
@@ -59,6 +62,8 @@ class HandConfig(ServiceConfig):
     command_rate_hz: float = 100.0  # targets (and servo puts) served per second; the latest wins
     guardian: bool = True  # `graspq hand` runs under the dead-man guardian (services/hand/guardian.py)
     guarded_by: int | None = None  # set by the guardian in its child: the guardian's pid
+    heartbeat_fd: int | None = None  # set by the guardian in its child: the pipe its loop beats on
+    hang_timeout_s: float = HANG_TIMEOUT_S  # the guardian kills a service silent this long (0: never)
 
 
 def check_config(config: HandConfig) -> None:
@@ -77,6 +82,8 @@ def check_config(config: HandConfig) -> None:
         raise ValueError(f"period_ms: must be 1..20 ms, got {config.period_ms}")
     if config.watchdog_periods < 2:
         raise ValueError("--watchdog-periods: must be at least 2")
+    if not (config.hang_timeout_s == 0 or 0.5 <= config.hang_timeout_s <= 60):
+        raise ValueError(f"--hang-timeout: must be 0 (never) or 0.5..60 s, got {config.hang_timeout_s:g}")
     if config.router_loss_s <= 0:
         raise ValueError("--router-loss: must be positive")
     if not 1.0 <= config.command_rate_hz <= 1000.0:
@@ -343,8 +350,10 @@ def _serve(svc: Service, driver: AllegroDriver, control: HandControl, config: Ha
     svc.add_status("liveness", book.status)
     svc.add_status("period_ms", lambda: config.period_ms)
     commands.start()
+    heartbeat = Heartbeat(config.heartbeat_fd)
     try:
         while not svc.stop.is_set():
+            heartbeat.beat()
             js = control.run_once(0.05)
             if js is not None:
                 _publish(svc, pub, driver, js)

@@ -1,0 +1,40 @@
+"""The hand service's heartbeat to its guardian: a byte on an inherited pipe from the control loop.
+
+A service that hangs without dying (a deadlock, a stopped process, a loop that no longer runs)
+would keep the hand squeezing as surely as a dead one, so the guardian also watches this pipe:
+no byte for ``hang_timeout`` seconds after the first one, and it kills the service and zeroes the
+hand. The pipe also ends (EOF) the moment the service dies, which wakes the guardian at once.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+
+#: seconds between two beats (the control loop runs every period, a few ms)
+BEAT_S = 0.1
+#: default seconds without a beat before the guardian kills the service: far above the loop's
+#: stalls on a busy host (tens of ms), far below the time a hung grip could do harm
+HANG_TIMEOUT_S = 2.0
+
+
+class Heartbeat:
+    """Writes a beat to ``fd`` at most every ``BEAT_S`` (nothing without an fd). Never blocks:
+    a guardian that does not read (it is stopped) must not stop the control loop."""
+
+    def __init__(self, fd: int | None) -> None:
+        self.fd = fd
+        self._next = 0.0
+        if fd is not None:
+            os.set_blocking(fd, False)
+
+    def beat(self) -> None:
+        if self.fd is None:
+            return
+        now = time.monotonic()
+        if now < self._next:
+            return
+        self._next = now + BEAT_S
+        with contextlib.suppress(BlockingIOError, BrokenPipeError):
+            os.write(self.fd, b".")
