@@ -355,6 +355,11 @@ def _fingers(value: Any) -> None:
             raise MessageError(f"fingers.{finger}: expected one of {CONTACT_STATES}, got {state!r}")
 
 
+def _refused(value: Any) -> None:
+    if not isinstance(value, dict) or any(f not in FINGERS or not isinstance(t, str) for f, t in value.items()):
+        raise MessageError("refused: expected a map of finger to a sentence")
+
+
 def _numbers_map(value: Any, name: str) -> None:
     """A map of text to a number or null (``age``)."""
     if not isinstance(value, dict):
@@ -389,6 +394,8 @@ class Metrics(Message):
             _contacts(data["contacts"])
         if "fingers" in data:
             _fingers(data["fingers"])
+        if "refused" in data:
+            _refused(data["refused"])
         for name in ("overload", "params"):
             optional_map(data.get(name), name)
         if "age" in data:

@@ -311,3 +311,38 @@ def test_the_simulated_world_reports_a_press_as_a_daq_does() -> None:
             np.testing.assert_allclose(c.force, t.force, atol=0.1)
     finally:
         world.close()
+
+
+def test_a_flipped_sign_is_refused_in_the_metrics_naming_the_setting(router: str, daq: str, tmp_path: Path) -> None:
+    """The same DAQ bytes with the tactile sign flipped (+1): every press points into its dome;
+    the metrics refuse those fingers and say which setting to check."""
+    tactile = ["-m", "services.tactile", "--connect", router, "--rig", RIG, "--port", daq, "--sign", "+1",
+               "--state-file", str(tmp_path / "tare.json")]  # fmt: skip
+    quality = ["-m", "services.quality", "--connect", router, "--rig", RIG, "--config", str(_quality_config(tmp_path))]
+    with Proc(*tactile), Proc(*quality), client(router) as session:
+        enc = zenoh.Encoding(ENCODING)
+        joints = session.declare_publisher(f"graspq/{RIG}/hand/joints", encoding=enc)
+        pose = session.declare_publisher(f"graspq/{RIG}/tracker/pose", encoding=enc)
+        got: list[dict[str, Any]] = []
+        stop = threading.Event()
+
+        def feed() -> None:
+            seq = 0
+            while not stop.wait(0.005):
+                seq += 1
+                joints.put(Joints(time.time(), seq, list(Q)).encode())
+                pose.put(Pose(time.time(), seq, OBJ_POS, OBJ_QUAT).encode())
+
+        feeder = threading.Thread(target=feed, daemon=True)
+        feeder.start()
+        try:
+            with Client(RIG, [router]) as c:
+                c.subscribe(got.append)
+                wait_for(lambda: any(m["fingers"].get("thumb") == "outside_valid_region" for m in got), timeout=60)
+            latest = next(m for m in reversed(got) if m["fingers"].get("thumb") == "outside_valid_region")
+        finally:
+            stop.set()
+            feeder.join(5)
+    assert not latest["contacts"] and not latest["unit"]["force_closure"]
+    assert "thumb" in latest["refused"] and "sign.thumb" in latest["refused"]["thumb"]
+    assert set(latest["refused"]) == {f for f, s in latest["fingers"].items() if s == "outside_valid_region"}

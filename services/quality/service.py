@@ -18,7 +18,7 @@ import zenoh
 from common.messages import ENCODING, FINGERS, Forces, Joints, MessageError, Pose, decode_payload, pack
 from common.service import Service, ServiceConfig
 from common.sync import LateRun, PoseBuffer, StampBounds, StreamBuffer
-from services.quality.core.contacts import Contact, ContactModel, contacts
+from services.quality.core.contacts import Contact, ContactModel, contacts, refusals
 from services.quality.core.uncertainty import Decimated, Grasp, with_lower_bounds
 from services.quality.history import MetricsRing, parse_history_parameters
 from services.quality.params import QualityParams, Unservable
@@ -444,7 +444,8 @@ class QualityPipeline:
         if formed is None:
             return None
         q, pose, palm, ages = formed
-        found, states = contacts(self.config.contact, q, self.smoothed(forces), pose, palm)
+        sensed = self.smoothed(forces)
+        found, states = contacts(self.config.contact, q, sensed, pose, palm)
         params = self.params
         result = score(found, params, self.config.reference)
         self._seq += 1
@@ -456,6 +457,7 @@ class QualityPipeline:
             **result,
             "contacts": [contact_map(c) for c in found],
             "fingers": states,
+            "refused": refusals(self.config.contact, sensed, states),
             "overload": forces.overload or {},
             "params": self._map_of(params),
             "age": {**ages, "set": time.time() - forces.stamp},
