@@ -12,8 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from services.world.rig import NICE, ROOT, Rig
+from services.world.rig import NICE, ROOT, Rig, quality_settings
 from services.world.scenario import load as load_scenario
+from services.world.scenario import parse as parse_scenario
 from services.world.up import EXIT_INTERRUPTED, EXIT_INVALID, EXIT_OK
 from tests.helpers import Proc, free_port, wait_for
 
@@ -130,3 +131,20 @@ def test_the_control_loop_runs_at_a_raised_priority(tmp_path: Path) -> None:
     finally:
         rig.close()
     assert hand.poll() is not None and quality.poll() is not None
+
+
+def test_the_rigs_quality_config_holds_the_simulated_sensors_mounts() -> None:
+    """The world simulates the sensors where the scenario mounts them; the quality service the rig
+    starts must compute contacts with the same mounts (as a calibrated rig's config does)."""
+    from common.settings import load_yaml
+    from services.quality.config import build_config
+    from services.world.scenario import DEFAULT_SCENARIO
+
+    data = load_yaml(DEFAULT_SCENARIO)
+    data.setdefault("contact", {})["mounts"] = {"thumb": {"xyz": [0.003, 0.0, 0.0443], "rpy": [0, -0.79, 3.14]}}
+    scenario = parse_scenario(data)
+    settings = quality_settings(scenario)
+    contact = build_config(settings, {}).contact
+    for finger, mount in scenario.mounts.items():
+        assert contact.mounts[finger] == mount, finger
+    assert contact.mounts["thumb"].xyz == (0.003, 0.0, 0.0443)

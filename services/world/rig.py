@@ -87,6 +87,8 @@ def quality_settings(scenario: Scenario) -> dict[str, Any]:
         "contact": {
             "hand": scenario.hand,
             "dome_radius": scenario.dome_radius,
+            # the simulated sensors' true mounts: what a calibrated rig's config holds
+            "mounts": {f: {"xyz": list(m.xyz), "rpy": list(m.rpy)} for f, m in scenario.mounts.items()},
             "palm_in_tracker": {
                 "position": [float(x) for x in palm[:3, 3]],
                 "orientation": [float(x) for x in quat],
