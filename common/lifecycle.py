@@ -7,11 +7,27 @@ All times are ``time.monotonic()`` seconds, so a wall-clock step never shortens 
 from __future__ import annotations
 
 import logging
+import signal
+import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Sequence
 from types import TracebackType
 from typing import Self
+
+
+def serve_until_signalled(paths: Sequence[str], poll: float = 0.5) -> None:
+    """A simulator run from the command line: print where it serves (one path or URL a line, so
+    a parent process reads them), then wait for SIGTERM or SIGINT."""
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda signum, frame: stop.set())
+    for path in paths:
+        sys.stdout.write(path + "\n")
+    sys.stdout.flush()
+    while not stop.wait(poll):
+        pass
 
 
 class Backoff:

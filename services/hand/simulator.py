@@ -16,14 +16,13 @@ import threading
 import time
 import uuid
 from collections.abc import Callable
-from types import FrameType
 from typing import Any
 
 import can
 import numpy as np
 
 from common.kinematics import LOWER, SAFETY_MARGIN, UPPER
-from common.lifecycle import Closeable
+from common.lifecycle import Closeable, serve_until_signalled
 
 from . import protocol as p
 
@@ -421,21 +420,11 @@ class SlcanSimulator(Closeable):
 
 
 def _serve_slcan(args: argparse.Namespace) -> int:
-    done = threading.Event()
-
-    def _on_signal(signum: int, frame: FrameType | None) -> None:
-        done.set()
-
-    signal.signal(signal.SIGTERM, _on_signal)
-    signal.signal(signal.SIGINT, _on_signal)
     with SlcanSimulator(device_id=args.device_id, left=args.left, serial=args.serial) as hand:
         # SIGUSR1: one garbled slcan line, for fault tests on a separate process
         signal.signal(signal.SIGUSR1, lambda signum, frame: hand.garble())
         hand.sim.drop_rate = args.drop_rate
-        sys.stdout.write(hand.path + "\n")
-        sys.stdout.flush()
-        while not done.wait(0.5):
-            pass
+        serve_until_signalled([hand.path])
     return 0
 
 

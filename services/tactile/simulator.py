@@ -12,7 +12,6 @@ import logging
 import os
 import random
 import select
-import signal
 import socket
 import sys
 import tempfile
@@ -21,7 +20,7 @@ import time
 from collections.abc import Mapping, Sequence
 
 from common.errors import DeviceError
-from common.lifecycle import Closeable
+from common.lifecycle import Closeable, serve_until_signalled
 from common.messages import FINGERS
 from common.pty import Pty
 from services.tactile import protocol as p
@@ -511,9 +510,6 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--force must look like index=0,0,1.5")
     if not 1 <= args.count <= (1 if args.channels == 4 else 4):
         parser.error("--count must be 1 with --channels 4, and 1-4 with --channels 1")
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
     sims: list[OptoForceSimulator] = []
     try:
         for i in range(args.count):
@@ -529,9 +525,7 @@ def main(argv: list[str] | None = None) -> int:
             sims.append(sim)
             sim.set_forces({k: v for k, v in forces.items() if k in sim.fingers})
             sim.start()
-            print(sim.url, flush=True)
-        while not stop.wait(0.2):
-            pass
+        serve_until_signalled([sim.url for sim in sims])
     finally:
         for sim in sims:
             sim.close()

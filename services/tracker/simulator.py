@@ -13,7 +13,6 @@ import logging
 import math
 import os
 import select
-import signal
 import sys
 import threading
 import time
@@ -21,13 +20,12 @@ import warnings
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from types import FrameType
 
 import numpy as np
 import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
-from common.lifecycle import Closeable
+from common.lifecycle import Closeable, serve_until_signalled
 from common.pty import Pty
 from services.tracker import protocol as proto
 
@@ -448,20 +446,11 @@ def main(argv: list[str] | None = None) -> int:
             proto.station_check(st)
     except (ValueError, proto.ProtocolError):
         parser.exit(2, f"{parser.prog}: error: --receivers: {args.receivers!r} must list stations 1-4\n")
-    stop = threading.Event()
-
-    def handler(signum: int, frame: FrameType | None) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGINT, handler)
     with FastrakSimulator(binary=args.binary, receivers=receivers, cycle=args.cycle) as sim:
         if not args.still:
             for st in receivers:
                 sim.set_trajectory(st, demo_trajectory)
-        print(sim.path, flush=True)
-        while not stop.wait(0.5):
-            pass
+        serve_until_signalled([sim.path])
     return 0
 
 
