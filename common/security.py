@@ -21,7 +21,16 @@ from common.keys import Keys, check_rig
 
 #: the roles, each a Zenoh username: one per service process, then the people and scripts
 DEVICE_ROLES = ("world", "hand", "tactile", "tracker", "quality")
-ROLES = (*DEVICE_ROLES, "operator", "viewer")
+#: tools that run as services of their own: each owns its keys and status, like a device role;
+#: ``replay`` also publishes the streams it carries in (the ROS 2 bridge, whose keys lie outside
+#: ``graspq/<rig>/``, has no role yet: docs/ros2.md)
+TOOL_ROLES = ("recorder", "replay")
+ROLES = (*DEVICE_ROLES, *TOOL_ROLES, "operator", "viewer")
+#: what each tool publishes besides its own keys
+TOOL_STREAMS = {
+    "recorder": (),
+    "replay": ("hand/joints", "tactile/forces", "tracker/pose", "quality/metrics", "sim/truth"),
+}
 PASSWORDS = "passwords"
 ROUTER_CONFIG = "router.json5"
 #: a password of 32 URL-safe characters (192 bits); never holds the dictionary's ``:``
@@ -55,6 +64,7 @@ def _owned(keys: Keys, role: str) -> list[str]:
     owned = [keys.of(role, "**"), keys.alive(role)]
     if role == "world":
         owned.append(keys.of("sim", "truth"))
+    owned += [f"{keys.root}/{stream}" for stream in TOOL_STREAMS.get(role, ())]
     return owned
 
 
@@ -79,7 +89,9 @@ def access_control(rig: str, roles: Iterable[str] = ROLES) -> dict[str, Any]:
 
     Subjects are matched by usrpwd username (the role name). Every role reads; each device role
     publishes, answers queries and holds a liveliness token only under its own keys
-    (``graspq/<rig>/<role>/**``, ``@alive/<role>``; the world also ``sim/truth``); ``operator``
+    (``graspq/<rig>/<role>/**``, ``@alive/<role>``; the world also ``sim/truth``); so do the tool
+    roles ``recorder`` and ``replay``, the latter also the streams it republishes (``TOOL_STREAMS``);
+    ``operator``
     also commands the hand and the scene, changes the quality parameters, tares and boresights;
     ``viewer`` only reads. Zenoh allows a message when a rule's key expression includes the
     message's, so a wildcard query such as ``graspq/<rig>/**`` is refused to every role.
@@ -101,7 +113,7 @@ def access_control(rig: str, roles: Iterable[str] = ROLES) -> dict[str, Any]:
     subjects = [{"id": role, "usernames": [role]} for role in roles]
     policies = [{"id": "read", "rules": ["read_ingress", "read_egress", "read_queries"], "subjects": roles}]
     for role in roles:
-        if role in DEVICE_ROLES:
+        if role in DEVICE_ROLES or role in TOOL_ROLES:
             rules.append(_rule(f"{role}_own", _OWN_INGRESS, "ingress", _owned(keys, role)))
             rules.append(_rule(f"{role}_queried", ["query"], "egress", _owned(keys, role)))
             policies.append({"id": role, "rules": [f"{role}_own", f"{role}_queried"], "subjects": [role]})

@@ -320,3 +320,29 @@ def service_status_as(endpoint: str, rig: str, service: str, config: Path) -> di
     with login(endpoint, config) as session:
         replies = wait_for(lambda: query_map(session, f"graspq/{rig}/{service}/status", timeout=1.0), timeout=30)
         return dict(replies[0])
+
+
+def test_the_replay_role_publishes_the_streams_but_never_commands(secure: tuple[str, security.Credentials]) -> None:
+    """``graspq replay`` republishes recorded streams: its role may put them, and its own status,
+    but not a command to the hand nor another service's status."""
+    endpoint, creds = secure
+    with login(endpoint, creds.config("replay")) as replay, login(endpoint, creds.config("viewer")) as viewer:
+        seen = Inbox()
+        sub = viewer.declare_subscriber(f"{KEYS.root}/**", seen)
+        wait_for(lambda: replay.put(KEYS.forces, b"f") or seen.count(KEYS.forces), timeout=10)
+        for key in (KEYS.joints, KEYS.pose, KEYS.metrics):
+            replay.put(key, b"recorded")
+        for key in (TARGET, KEYS.of("hand", "servo"), KEYS.of("quality", "params"), KEYS.status("hand")):
+            replay.put(key, b"forged")
+        status = replay.declare_queryable(KEYS.status("replay"), lambda q: q.reply(KEYS.status("replay"), b"up"))
+        replay.put(KEYS.forces, b"last")  # after everything above, on the same session
+        wait_for(lambda: seen.count(KEYS.forces) >= 2, timeout=10)
+        # callbacks may run on several threads: wait for each allowed stream rather than assume order
+        wait_for(lambda: all(seen.count(k) for k in (KEYS.joints, KEYS.pose, KEYS.metrics)), timeout=10)
+        assert [seen.count(k) for k in (KEYS.joints, KEYS.pose, KEYS.metrics)] == [1, 1, 1]
+        assert [seen.count(k) for k in (TARGET, KEYS.of("hand", "servo"), KEYS.of("quality", "params"))] == [0, 0, 0]
+        assert seen.count(KEYS.status("hand")) == 0
+        replies = wait_for(lambda: [r for r in viewer.get(KEYS.status("replay"), timeout=2.0) if r.ok], timeout=10)
+        assert replies[0].ok.payload.to_bytes() == b"up"
+        for entity in (sub, status):
+            entity.undeclare()
