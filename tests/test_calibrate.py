@@ -5,6 +5,7 @@ as a user runs it, against a simulated rig whose sensors sit where the defaults 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -21,6 +22,7 @@ from common.messages import FINGERS
 from services.calibrate import fit
 from services.world.geometry import Shape
 from services.world.physics import ContactWorld
+from services.world.rig import NICE
 from services.world.scenario import PROBE_RADIUS, SceneObject
 from services.world.scenario import load as load_scenario
 from tests.helpers import ROOT, Proc, free_port, start_router, wait_for
@@ -121,12 +123,16 @@ def adapter_rig(tmp_path: Path) -> Iterator[tuple[str, Path, Path]]:
     procs = [router]
     try:
         ready = tmp_path / "devices.json"
+        # the world and the hand at the priority graspq up gives them (services/world/rig.py), as a
+        # user's `graspq up --keep-running` rig runs: a starved world stops reading the hand's pty
+        raised = ("nice", "-n", str(NICE["world"])) if os.geteuid() == 0 else ()
         procs.append(Proc("-m", "services.world", *common, "--scenario", str(tmp_path / "scenario.yaml"),
-                          "--ready-file", str(ready)))  # fmt: skip
+                          "--ready-file", str(ready), prefix=raised))  # fmt: skip
         wait_for(ready.exists, timeout=60)
         devices = json.loads(ready.read_text())
+        # a busy host stalls the hand service's loop for seconds: its guardian would kill it
         procs.append(Proc("-m", "services.hand", *common, "--interface", "slcan", "--channel", devices["hand"],
-                          "--watchdog-periods", "50"))  # fmt: skip
+                          "--watchdog-periods", "50", "--hang-timeout", "10", prefix=raised))  # fmt: skip
         procs.append(Proc("-m", "services.tactile", *common, "--port", devices["tactile"],
                           "--state-file", str(tmp_path / "tare.json")))  # fmt: skip
         procs.append(Proc("-m", "services.tracker", *common, "--port", devices["tracker"]))

@@ -50,13 +50,15 @@ BORESIGHT_TOL = 1.0  # deg
 MOUNT_RMS_TOL = 0.001  # m: touches of one finger that disagree by more than this fail the fit
 MANUAL_TIMEOUT = 60.0  # s a person has for each press
 TOUCH = 0.1  # N: the simulated probe touches (five times the sensor noise)
-SIM_ATTEMPTS = 3  # tries per simulated press
+SIM_ATTEMPTS = 5  # tries per simulated press
 APPROACH = 0.008  # m: the simulated probe starts this far outside the dome the config expects
 PRESS_STEP = 0.0003  # m the simulated probe moves in per step once it touches ...
 PRESS_SETTLE = 0.2  # s ... and the time each step is given
 STEADY = 0.003  # rad: joints that moved less than this in 0.25 s have settled
 FRESH = 0.5  # s: joints older than this are not the hand's current posture
 STEADY_TIMEOUT = 10.0  # s a press may take to come to rest
+PRESS_TIMEOUT = 30.0  # s the simulated probe may take to reach a press
+SERVO_LOST = 2.0  # s after a servo put the hand may still report the servo off (it is polled each 1 s)
 HELD = 0.15  # rad: a finger that moved more than this during a press was let go (servo off)
 
 
@@ -96,35 +98,62 @@ def press(setup: Setup, finger: str, direction: tuple[float, float, float], what
 
 
 def _press_sim(setup: Setup, finger: str, direction: tuple[float, float, float]) -> fit.Touch | None:
-    """The probe walked onto the dome by ``sim/scene``; tried again when the hand lets go meanwhile
-    (a simulated hand on a busy host can fault and turn its servo off)."""
-    for _attempt in range(SIM_ATTEMPTS):
+    """The probe walked onto the dome by ``sim/scene``; tried again when no press came or the
+    finger ended far from where it started."""
+    for attempt in range(1, SIM_ATTEMPTS + 1):
         q = _steady_hand(setup)
         if q is None:
+            print(f"  {finger}: try {attempt}: the hand did not come to rest with the servo on", flush=True)
             continue
         touch = _walk_probe(setup, finger, direction, q)
         moved = float(np.max(np.abs(setup.link.current_joints() - q)))
-        if touch is not None and moved < HELD and _servo_on(setup):
+        if touch is not None and moved < HELD:
             return touch
+        print(f"  {finger}: try {attempt}: {'the finger let go' if touch else 'no press'}, trying again", flush=True)
         setup.link.place_probe(None)
         time.sleep(0.3)
     return None
 
 
 def _servo_on(setup: Setup) -> bool:
-    control = setup.link.status("hand").get("control", {})
-    return bool(control.get("servo", True)) if isinstance(control, dict) else True
+    """Servo on by fresh joints: after a hand fault the finger is limp until a servo put, and no
+    joints come while the hand's bus reopens. Read from the joint stream, not hand/status: a
+    status query can time out on a busy host. Hand status only where the joints do not say."""
+    link = setup.link
+    if link.servo is None:
+        control = link.status("hand").get("control", {})
+        return bool(control.get("servo", True)) if isinstance(control, dict) else True
+    return link.servo and link.servo_reported is not False and link.joints_age() < FRESH
+
+
+def _keep_servo(setup: Setup) -> bool:
+    """True while the servo is on; else asks for it again (the open pose, as every press holds)
+    and returns False. A simulated hand on a busy host faults every few seconds (a torque write
+    to the world's pty times out while the world is starved) and the hand service then holds
+    the servo off until a servo put; the press goes on once the finger is back."""
+    link = setup.link
+    if _servo_on(setup):
+        return True
+    if link.servo and time.monotonic() - link.servo_put_at > SERVO_LOST:
+        # the hand service has its servo on but the hand reports it off (the servo frame was lost
+        # in a fault): a servo-on put alone changes nothing there, off and then on sends it again
+        link.put_json(link.keys.of("hand", "servo"), "off")
+        time.sleep(0.1)  # apart, or the hand service serves only the newer of the two puts
+    if not link.servo or time.monotonic() - link.servo_put_at > SERVO_LOST:
+        link.hand("open")
+    return False
 
 
 def _steady_hand(setup: Setup) -> np.ndarray | None:
-    """Servo on, the open pose, and joints that have stopped moving (None after 10 s)."""
+    """Servo on, the open pose, and joints that have stopped moving (None after 10 s). The servo
+    is asked for again whenever it is found off: a fault meanwhile latches it off."""
     setup.link.hand("open")
     deadline = time.monotonic() + 10.0
     last = setup.link.current_joints()
     while time.monotonic() < deadline:
         setup.link.wait(0.25)
         q = setup.link.current_joints()
-        if float(np.max(np.abs(q - last))) < STEADY and setup.link.joints_age() < FRESH and _servo_on(setup):
+        if _keep_servo(setup) and float(np.max(np.abs(q - last))) < STEADY and setup.link.joints_age() < FRESH:
             return q
         last = q
     return None
@@ -133,7 +162,8 @@ def _steady_hand(setup: Setup) -> np.ndarray | None:
 def _walk_probe(setup: Setup, finger: str, direction: tuple[float, float, float], q: np.ndarray) -> fit.Touch | None:
     """Bring the ball in along ``direction`` towards the dome centre the config expects: quickly
     until it touches, then in small steps, each given time to settle (the finger's position loop
-    yields to the press), until the press holds above ``press``."""
+    yields to the press), until the press holds above ``press``. While the servo is off (a
+    hand fault) the probe waits where it is: a limp finger only gives way."""
     link, i = setup.link, FINGERS.index(finger)
     sensor = setup.contact.hand.sensor_frames(q, setup.mounts())[i]
     along = sensor[:3, :3] @ np.asarray(direction)
@@ -146,9 +176,12 @@ def _walk_probe(setup: Setup, finger: str, direction: tuple[float, float, float]
         if f is not None and float(np.linalg.norm(f)) > TOUCH:
             break
         distance -= 0.0004
-    while distance > stop:  # press
+    deadline = time.monotonic() + PRESS_TIMEOUT
+    while distance > stop and time.monotonic() < deadline:  # press
         link.wait(PRESS_SETTLE)
         held = float(np.linalg.norm(link.mean_forces(0.05).get(finger, 0.0)))
+        if not _keep_servo(setup):
+            continue
         if held > setup.press:
             return _measure(setup, finger, lambda: link.place_probe(None))
         distance -= PRESS_STEP if held < setup.press / 3 else PRESS_STEP / 3
@@ -185,10 +218,13 @@ def _measure(setup: Setup, finger: str, release: Any) -> fit.Touch | None:
     found: tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]] | None = None
     while found is None and time.monotonic() < deadline:
         link.wait(SETTLE)
+        if setup.sim and not _keep_servo(setup):
+            continue  # servo on again and the window once the finger is back: no put comes between
         before = link.current_joints()
         forces = link.mean_forces(MEASURE)
         after = link.current_joints()
-        if float(np.max(np.abs(after - before))) < STEADY and finger in forces and link.joints_age() < FRESH:
+        held = not setup.sim or _servo_on(setup)
+        if float(np.max(np.abs(after - before))) < STEADY and finger in forces and link.joints_age() < FRESH and held:
             found = ((before + after) / 2.0, link.current_pose()[0], forces)
     release()
     time.sleep(0.15)

@@ -17,18 +17,22 @@ import zenoh
 from common.client import QueryError, get
 from common.errors import LinkError
 from common.keys import Keys
+from common.lifecycle import Closeable
 from common.messages import FINGERS, Forces, Joints, MessageError, Pose, unpack_map
 from common.session import ZenohOptions, open_session
 
 #: force samples kept for averaging (at 1 kHz: 0.5 s)
 KEEP = 500
+#: s a stalled force stream is waited for before the rig counts as silent (a busy host stalls
+#: the tactile service for a second or two)
+STALL = 5.0
 
 
 class RigError(LinkError):
     """The rig did not answer or did not deliver what a step needs; the text says what to check."""
 
 
-class RigLink:
+class RigLink(Closeable):
     """One Zenoh session on a rig; keeps the newest joints and probe pose and recent forces."""
 
     def __init__(self, options: ZenohOptions, rig: str) -> None:
@@ -38,6 +42,9 @@ class RigLink:
         self.forces: deque[tuple[float, dict[str, np.ndarray]]] = deque(maxlen=KEEP)
         self.joints: np.ndarray | None = None
         self.joints_at = 0.0  # time.monotonic() of the newest joints
+        self.servo: bool | None = None  # the servo as the newest joints report it (None: not reported)
+        self.servo_reported: bool | None = None  # ... and as the hand itself last reported it (polled)
+        self.servo_put_at = 0.0  # time.monotonic() of the newest servo-on put
         self.pose: tuple[np.ndarray, np.ndarray] | None = None  # position, quaternion wxyz
         self.clock: float | None = None  # the simulated world's clock (sim/truth), simulated rigs only
         self._subs = [
@@ -62,9 +69,13 @@ class RigLink:
 
     def _on_joints(self, sample: zenoh.Sample) -> None:
         msg = Joints.decode(sample.payload.to_bytes())
+        status = msg.status or {}
+        servo, reported = status.get("servo"), status.get("servo_on_reported")
         with self._lock:
             self.joints = np.asarray(msg.position)
             self.joints_at = time.monotonic()
+            self.servo = servo if isinstance(servo, bool) else None
+            self.servo_reported = reported if isinstance(reported, bool) else None
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
         msg = Pose.decode(sample.payload.to_bytes())
@@ -111,20 +122,20 @@ class RigLink:
 
     def mean_forces(self, seconds: float) -> dict[str, np.ndarray]:
         """Mean per finger over the last ``seconds`` (waits that long first; on a stalled stream
-        up to 1 s more for a sample). RigError when none came."""
+        up to ``STALL`` s more for a sample). RigError when none came."""
         time.sleep(seconds)
-        deadline = time.monotonic() + 1.0
+        deadline = time.monotonic() + STALL
         while True:
             now = time.monotonic()
             with self._lock:
                 recent = [f for t, f in self.forces if now - t <= max(seconds, 0.02)]
                 if not recent and self.forces and now > deadline:
-                    recent = [self.forces[-1][1]] if now - self.forces[-1][0] < 2.0 else []
+                    recent = [self.forces[-1][1]] if now - self.forces[-1][0] < STALL + 1.0 else []
             if recent or now > deadline:
                 break
             time.sleep(0.02)
         if not recent:
-            raise RigError(f"no tactile/forces for {seconds + 1.0:.1f} s: is the tactile service up?")
+            raise RigError(f"no tactile/forces for {seconds + STALL:.1f} s: is the tactile service up?")
         return {finger: np.mean([f[finger] for f in recent if finger in f], axis=0)
                 for finger in FINGERS if any(finger in f for f in recent)}  # fmt: skip
 
@@ -163,6 +174,7 @@ class RigLink:
     def hand(self, pose: str | list[float]) -> None:
         """Servo on and a target (a named pose or 16 angles in rad)."""
         self.put_json(self.keys.of("hand", "servo"), "on")
+        self.servo_put_at = time.monotonic()
         self.put_json(self.keys.of("hand", "target"), {"pose": pose} if isinstance(pose, str) else pose)
 
     def place_probe(self, position_palm: np.ndarray | None, orientation: np.ndarray | None = None) -> None:
@@ -194,9 +206,3 @@ class RigLink:
         for sub in self._subs:
             sub.undeclare()
         self.session.close()
-
-    def __enter__(self) -> RigLink:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

@@ -40,7 +40,7 @@ def parser() -> argparse.ArgumentParser:
         "--hang-timeout",
         type=float,
         metavar="S",
-        help="the guardian kills the service and zeroes the hand when its control loop is silent S s (2; 0: never)",
+        help="the guardian kills the service and zeroes the hand when its control loop is silent S s (5; 0: never)",
     )
     ap.add_argument("--guarded-by", type=int, metavar="PID", help=argparse.SUPPRESS)  # set by the guardian
     ap.add_argument("--heartbeat-fd", type=int, metavar="FD", help=argparse.SUPPRESS)  # set by the guardian

@@ -14,9 +14,10 @@ import time
 
 #: seconds between two beats (the control loop runs every period, a few ms)
 BEAT_S = 0.1
-#: default seconds without a beat before the guardian kills the service: far above the loop's
-#: stalls on a busy host (tens of ms), far below the time a hung grip could do harm
-HANG_TIMEOUT_S = 2.0
+#: default seconds without a beat before the guardian kills the service: above the loop's stalls
+#: on a heavily loaded host (seconds were seen beside CPU hogs without raised priority; tens of ms
+#: is usual), short against the time a hung grip could do harm
+HANG_TIMEOUT_S = 5.0
 
 
 class Heartbeat:
