@@ -132,7 +132,9 @@ def test_a_hung_service_is_killed_and_the_hand_zeroed(router: str, hand: SlcanSi
             assert gone(service)
         assert hand.sim.periods == (0, 0, 0, 0)
         assert "no heartbeat for" in guardian.output() and "hung" in guardian.output()
-    assert took >= 1.0  # not before the timeout: a busy loop is not a hung one
+    # not at once: the guardian waited for the timeout, counted from the last beat (at most a beat
+    # period before the stop, more when the loop itself lagged on a busy host)
+    assert took > 0.5
     print(f"torque zero {took * 1000:.0f} ms after the service stopped (hang timeout 1 s)")
 
 
@@ -141,3 +143,19 @@ def test_the_hang_timeout_is_checked() -> None:
     with done:
         code = done.popen.wait(30)
     assert code == 2 and "--hang-timeout: must be 0 (never) or 0.5..60 s, got 0.1" in done.output()
+
+
+def test_a_silent_service_with_the_servo_off_is_left_alone(router: str, hand: SlcanSimulator) -> None:
+    """Silence while no torque can be applied (servo off, none asked for: a bus reopen after a
+    fault, a busy host) harms nothing: the guardian does not kill the service for it."""
+    args = ["--interface", "slcan", "--channel", hand.path, "--watchdog-periods", "50", "--hang-timeout", "1"]
+    with Proc("-m", "services.hand", *args, "--connect", router, "--rig", RIG) as guardian:
+        status = wait_for(lambda: (s := service_status(router, RIG, "hand", 30))["state"] == "running" and s, 30)
+        service = int(status["pid"])
+        with reaped(service):
+            os.kill(service, signal.SIGSTOP)
+            time.sleep(2.5)
+            assert guardian.popen.poll() is None and not gone(service)
+            os.kill(service, signal.SIGCONT)
+            assert guardian.stop() == 0
+        assert "no heartbeat" not in guardian.output()

@@ -215,6 +215,32 @@ def daq(request: pytest.FixtureRequest) -> Iterator[str]:
             presser.join(5)
 
 
+@contextlib.contextmanager
+def still_hand_and_object(session: zenoh.Session) -> Iterator[None]:
+    """Publish the hand's joints ``Q`` and the object's pose at 200 Hz, as a still rig would."""
+    enc = zenoh.Encoding(ENCODING)
+    joints = session.declare_publisher(f"graspq/{RIG}/hand/joints", encoding=enc)
+    pose = session.declare_publisher(f"graspq/{RIG}/tracker/pose", encoding=enc)
+    stop = threading.Event()
+
+    def feed() -> None:
+        seq = 0
+        while not stop.wait(0.005):
+            seq += 1
+            joints.put(Joints(time.time(), seq, list(Q)).encode())
+            pose.put(Pose(time.time(), seq, OBJ_POS, OBJ_QUAT).encode())
+
+    feeder = threading.Thread(target=feed, daemon=True)
+    feeder.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        feeder.join(5)
+        joints.undeclare()
+        pose.undeclare()
+
+
 def test_daq_bytes_through_tactile_and_quality_give_the_contacts(router: str, daq: str, tmp_path: Path) -> None:
     """DAQ bytes through the tactile service (host tare on the no-load samples, default sign) and
     the quality service: contacts where the press puts them, in the object frame."""
@@ -222,31 +248,13 @@ def test_daq_bytes_through_tactile_and_quality_give_the_contacts(router: str, da
                "--state-file", str(tmp_path / "tare.json")]  # fmt: skip
     quality = ["-m", "services.quality", "--connect", router, "--rig", RIG, "--config", str(_quality_config(tmp_path))]
     with Proc(*tactile) as tactile_proc, Proc(*quality) as quality_proc, client(router) as session:
-        enc = zenoh.Encoding(ENCODING)
-        joints = session.declare_publisher(f"graspq/{RIG}/hand/joints", encoding=enc)
-        pose = session.declare_publisher(f"graspq/{RIG}/tracker/pose", encoding=enc)
         got: list[dict[str, Any]] = []
-        stop = threading.Event()
-
-        def feed() -> None:  # the hand and the tracker, still
-            seq = 0
-            while not stop.wait(0.005):
-                seq += 1
-                joints.put(Joints(time.time(), seq, list(Q)).encode())
-                pose.put(Pose(time.time(), seq, OBJ_POS, OBJ_QUAT).encode())
-
-        feeder = threading.Thread(target=feed, daemon=True)
-        feeder.start()
-        try:
-            with Client(RIG, [router]) as c:
-                c.subscribe(got.append)
-                wait_for(lambda: any(m["fingers"].get("thumb") == "contact" for m in got), timeout=60)
-                time.sleep(0.3)
+        with still_hand_and_object(session), Client(RIG, [router]) as c:
+            c.subscribe(got.append)
+            wait_for(lambda: any(m["fingers"].get("thumb") == "contact" for m in got), timeout=60)
+            time.sleep(0.3)
             latest = got[-1]
             status = service_status(router, RIG, "tactile")
-        finally:
-            stop.set()
-            feeder.join(5)
         assert status["tare"]["state"] == "tared" and not status["sign_check"]
         assert latest["fingers"] == {"index": "contact", "middle": "contact", "ring": "no_contact", "thumb": "contact"}
         frames = HandModel.right().sensor_frames(Q)
@@ -320,29 +328,11 @@ def test_a_flipped_sign_is_refused_in_the_metrics_naming_the_setting(router: str
                "--state-file", str(tmp_path / "tare.json")]  # fmt: skip
     quality = ["-m", "services.quality", "--connect", router, "--rig", RIG, "--config", str(_quality_config(tmp_path))]
     with Proc(*tactile), Proc(*quality), client(router) as session:
-        enc = zenoh.Encoding(ENCODING)
-        joints = session.declare_publisher(f"graspq/{RIG}/hand/joints", encoding=enc)
-        pose = session.declare_publisher(f"graspq/{RIG}/tracker/pose", encoding=enc)
         got: list[dict[str, Any]] = []
-        stop = threading.Event()
-
-        def feed() -> None:
-            seq = 0
-            while not stop.wait(0.005):
-                seq += 1
-                joints.put(Joints(time.time(), seq, list(Q)).encode())
-                pose.put(Pose(time.time(), seq, OBJ_POS, OBJ_QUAT).encode())
-
-        feeder = threading.Thread(target=feed, daemon=True)
-        feeder.start()
-        try:
-            with Client(RIG, [router]) as c:
-                c.subscribe(got.append)
-                wait_for(lambda: any(m["fingers"].get("thumb") == "outside_valid_region" for m in got), timeout=60)
-            latest = next(m for m in reversed(got) if m["fingers"].get("thumb") == "outside_valid_region")
-        finally:
-            stop.set()
-            feeder.join(5)
+        with still_hand_and_object(session), Client(RIG, [router]) as c:
+            c.subscribe(got.append)
+            wait_for(lambda: any(m["fingers"].get("thumb") == "outside_valid_region" for m in got), timeout=60)
+        latest = next(m for m in reversed(got) if m["fingers"].get("thumb") == "outside_valid_region")
     assert not latest["contacts"] and not latest["unit"]["force_closure"]
     assert "thumb" in latest["refused"] and "sign.thumb" in latest["refused"]["thumb"]
     assert set(latest["refused"]) == {f for f, s in latest["fingers"].items() if s == "outside_valid_region"}

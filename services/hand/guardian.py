@@ -34,6 +34,7 @@ import numpy as np
 from common.service import setup_logging
 
 from . import protocol as p
+from .heartbeat import HOLDING
 from .service import HandConfig, bus_kwargs
 
 log = logging.getLogger("graspq.hand.guardian")
@@ -105,17 +106,19 @@ def _preload(interface: str) -> None:
 def _watch(
     child: subprocess.Popen[bytes], beats: int, hang_timeout: float, stopping: Callable[[], bool]
 ) -> float | None:
-    """Wait until the service ends (EOF on ``beats``, at once) or falls silent: after its first
-    beat, ``hang_timeout`` s without one (0: never), unless a stop is under way. Kills a silent
-    service with SIGKILL and returns how long it was silent; None when it ended by itself."""
-    last: float | None = None  # no beat yet: starting up, the hand not yet commanded
+    """Wait until the service ends (EOF on ``beats``, at once) or falls silent while it may hold
+    the hand: ``hang_timeout`` s (0: never) after a ``HOLDING`` beat without another, unless a
+    stop is under way. Kills a silent service with SIGKILL and returns how long it was silent;
+    None when it ended by itself."""
+    last: float | None = None  # the newest HOLDING beat; None while idle (no torque) or starting
     while child.poll() is None:
         ready, _, _ = select.select([beats], [], [], 0.1)
         now = time.monotonic()
         if ready:
-            if not os.read(beats, 4096):
+            data = os.read(beats, 4096)
+            if not data:
                 return None  # the write end closed: the service is gone
-            last = now
+            last = now if data[-1:] == HOLDING else None
         elif hang_timeout > 0 and last is not None and not stopping() and now - last > hang_timeout:
             log.error("hand service (pid %d): no heartbeat for %.1f s; killing it", child.pid, now - last)
             with contextlib.suppress(ProcessLookupError):

@@ -2,8 +2,11 @@
 
 A service that hangs without dying (a deadlock, a stopped process, a loop that no longer runs)
 would keep the hand squeezing as surely as a dead one, so the guardian also watches this pipe:
-no byte for ``hang_timeout`` seconds after the first one, and it kills the service and zeroes the
-hand. The pipe also ends (EOF) the moment the service dies, which wakes the guardian at once.
+each beat says whether the hand may be applying torque (``HOLDING``: servo on, or asked for) or
+not (``IDLE``); no beat for ``hang_timeout`` seconds after a ``HOLDING`` one, and it kills the
+service and zeroes the hand. A service that is silent while idle (a bus reopen after a fault can
+take seconds on a busy host) leaves the hand without torque and is left alone. The pipe also
+ends (EOF) the moment the service dies, which wakes the guardian at once.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ BEAT_S = 0.1
 #: on a heavily loaded host (seconds were seen beside CPU hogs without raised priority; tens of ms
 #: is usual), short against the time a hung grip could do harm
 HANG_TIMEOUT_S = 5.0
+HOLDING, IDLE = b"1", b"0"
 
 
 class Heartbeat:
@@ -27,15 +31,17 @@ class Heartbeat:
     def __init__(self, fd: int | None) -> None:
         self.fd = fd
         self._next = 0.0
+        self._holding = False
         if fd is not None:
             os.set_blocking(fd, False)
 
-    def beat(self) -> None:
+    def beat(self, holding: bool) -> None:
+        """``holding``: the hand may apply torque before the next beat (servo on or asked for)."""
         if self.fd is None:
             return
         now = time.monotonic()
-        if now < self._next:
+        if now < self._next and holding == self._holding:
             return
-        self._next = now + BEAT_S
+        self._next, self._holding = now + BEAT_S, holding
         with contextlib.suppress(BlockingIOError, BrokenPipeError):
-            os.write(self.fd, b".")
+            os.write(self.fd, HOLDING if holding else IDLE)

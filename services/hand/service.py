@@ -353,7 +353,8 @@ def _serve(svc: Service, driver: AllegroDriver, control: HandControl, config: Ha
     heartbeat = Heartbeat(config.heartbeat_fd)
     try:
         while not svc.stop.is_set():
-            heartbeat.beat()
+            # before the step: a servo-on request is counted as holding before it can apply torque
+            heartbeat.beat(driver.servo_on or control.servo_requested)
             js = control.run_once(0.05)
             if js is not None:
                 _publish(svc, pub, driver, js)
