@@ -95,16 +95,16 @@ def bench_slcan(driver_cls: Any = AllegroDriver, label: str = "", load: int = 0)
             c0, w0 = time.process_time(), time.monotonic()
             n = 0
             while time.monotonic() - w0 < SECONDS:
-                if drv.read_set(0.1) is not None:
+                if drv.read(0.1) is not None:
                     n += 1
             dt = time.monotonic() - w0
             where = f"beside {load} CPU-bound processes" if load else "idle host"
             print(
                 f"driver{label} over slcan pty (separate simulator process, {where}): {n / dt:.1f} sets/s, "
                 f"driver CPU {100 * (time.process_time() - c0) / dt:.0f} % of a core, "
-                f"incomplete sets {drv.counts['incomplete_set']}, "
-                f"watchdog faults {drv.counts['watchdog']} ({periods} periods), "
-                f"bus faults {drv.counts['bus_error']}"
+                f"incomplete sets {drv.counters['incomplete_set']}, "
+                f"watchdog faults {drv.counters['watchdog']} ({periods} periods), "
+                f"bus faults {drv.counters['bus_error']}"
             )
 
 

@@ -72,27 +72,27 @@ def read_sets(drv: AllegroDriver, n: int, limit: float = 5.0) -> list[JointSet]:
     out: list[JointSet] = []
     end = time.monotonic() + limit
     while len(out) < n and time.monotonic() < end:
-        js = drv.read_set(0.1)
+        js = drv.read(0.1)
         if js is not None:
             out.append(js)
-    assert len(out) == n, f"got {len(out)} of {n} sets; counts {dict(drv.counts)}"
+    assert len(out) == n, f"got {len(out)} of {n} sets; counts {dict(drv.counters)}"
     return out
 
 
 def run_until_degraded(drv: AllegroDriver, limit: float = 3.0) -> None:
     end = time.monotonic() + limit
     while drv.state != "degraded" and time.monotonic() < end:
-        drv.read_set(0.05)
+        drv.read(0.05)
     assert drv.state == "degraded"
 
 
 def recover(drv: AllegroDriver, limit: float = 5.0) -> JointSet:
     end = time.monotonic() + limit
     while time.monotonic() < end:
-        js = drv.read_set(0.1)
+        js = drv.read(0.1)
         if js is not None:
             return js
-    raise AssertionError(f"driver did not recover: {drv.state} {drv.detail} {dict(drv.counts)}")
+    raise AssertionError(f"driver did not recover: {drv.state} {drv.detail} {dict(drv.counters)}")
 
 
 # ------------------------------------------------------------ start-up, decoding, shutdown
@@ -110,7 +110,7 @@ def test_startup_reads_info_and_streams_sets(rig: Rig) -> None:
         assert [s.seq for s in sets] == list(range(sets[0].seq, sets[0].seq + 20))
         np.testing.assert_allclose(sets[-1].position, q, atol=p.RAD_PER_COUNT)
         assert sets[-1].temperature is not None and np.all(sets[-1].temperature == 35)
-        assert drv.counts["unknown_id"] == drv.counts["garbled"] == 0
+        assert drv.counters["unknown_id"] == drv.counters["garbled"] == 0
 
 
 def test_shutdown_sends_zero_torque_servo_off_and_zero_period(rig: Rig) -> None:
@@ -147,7 +147,7 @@ def test_temperatures_and_status_bits_are_polled(vrig: Rig) -> None:
         end = time.monotonic() + 5
         js = None
         while time.monotonic() < end:
-            js = drv.read_set(0.1)
+            js = drv.read(0.1)
             if js is not None and js.status is not None and js.status.temperature_fault:
                 break
         assert js is not None and js.status is not None and js.temperature is not None
@@ -164,14 +164,14 @@ def test_garbled_unknown_remote_and_v3_frames_are_counted(rig: Rig) -> None:
         rig.sim.inject(p.request(p.POSITION))
         rig.sim.inject(p.position_frame(0, (1, 2, 3, 4), device=1))
         end = time.monotonic() + 5
-        while time.monotonic() < end and drv.counts["other_device"] == 0:
-            drv.read_set(0.05)
+        while time.monotonic() < end and drv.counters["other_device"] == 0:
+            drv.read(0.05)
         read_sets(drv, 5)
-        assert drv.counts["garbled"] == 1
-        assert drv.counts["unknown_id"] == 1
-        assert drv.counts["v3"] == 1
-        assert drv.counts["remote"] == 1
-        assert drv.counts["other_device"] == 1
+        assert drv.counters["garbled"] == 1
+        assert drv.counters["unknown_id"] == 1
+        assert drv.counters["v3"] == 1
+        assert drv.counters["remote"] == 1
+        assert drv.counters["other_device"] == 1
         assert drv.state == "running"
 
 
@@ -180,7 +180,7 @@ def test_dropped_frame_restarts_the_set(vrig: Rig) -> None:
         read_sets(drv, 3)
         vrig.sim.drop_next(1)
         read_sets(drv, 5)
-        assert drv.counts["incomplete_set"] >= 1
+        assert drv.counters["incomplete_set"] >= 1
         assert drv.state == "running"
 
 
@@ -223,17 +223,17 @@ def test_no_torn_set_under_drops_reorders_and_reader_stalls(rig: Rig) -> None:
                     rig.sim.reorder_next(1)  # one set at a time: CAN never reorders, see drop_plan
                 if rng.random() < 0.2:
                     time.sleep(rng.uniform(0.001, 0.012))  # the reader is preempted: frames queue up
-                js = drv.read_set(0.1)
+                js = drv.read(0.1)
                 if js is not None:
                     got.append(js)
-            assert len(got) - start == n, f"{len(got) - start} of {n} sets; {dict(drv.counts)}"
+            assert len(got) - start == n, f"{len(got) - start} of {n} sets; {dict(drv.counters)}"
 
         rig.sim.drop_frames(drop_plan(rng, 1200, 0.2))
         read_some(150)
-        broken = drv.counts["incomplete_set"]
+        broken = drv.counters["incomplete_set"]
         assert broken > 20  # the drops happened and were seen
         read_some(100, reorder=True)
-        assert drv.counts["incomplete_set"] > broken + 10
+        assert drv.counters["incomplete_set"] > broken + 10
         sent = set(rig.sim.sent_sets)
         torn = [js.seq for js in got if tuple(int(v) for v in js.raw) not in sent]
         assert not torn, f"sets {torn} match no set the hand sent"
@@ -258,10 +258,10 @@ def test_set_parsed_far_apart_is_accepted(rig: Rig) -> None:
             return msg
 
         bus.recv = stalled_recv  # type: ignore[method-assign]
-        before = drv.counts["sets"]
+        before = drv.counters["sets"]
         sets = read_sets(drv, 12)
         assert stalls[0] == 10
-        assert drv.counts["incomplete_set"] == 0 and drv.counts["sets"] - before == 12
+        assert drv.counters["incomplete_set"] == 0 and drv.counters["sets"] - before == 12
         sent = set(rig.sim.sent_sets)
         assert all(tuple(int(v) for v in js.raw) in sent for js in sets)
 
@@ -276,23 +276,23 @@ def test_garbled_slcan_line_is_a_bus_fault_and_sets_resume() -> None:
             drv.set_servo(True)
             r.slcan.garble()
             run_until_degraded(drv)
-            assert drv.counts["bus_error"] == 1 and drv.faults == 1
+            assert drv.counters["bus_error"] == 1 and drv.faults == 1
             assert "ValueError" in drv.detail and not drv.servo_on
             wait_for(lambda: not r.sim.servo_on, timeout=5)
             recover(drv)
             read_sets(drv, 10)
-            assert drv.state == "running" and drv.counts["reopen"] >= 1
+            assert drv.state == "running" and drv.counters["reopen"] >= 1
             r.slcan.garble(b"t0848ZZ\r")  # not hex: bytearray.fromhex raises another ValueError
             run_until_degraded(drv)
-            assert drv.counts["bus_error"] == 2
+            assert drv.counters["bus_error"] == 2
             recover(drv)
-            garbled, broken = drv.counts["garbled"], drv.counts["incomplete_set"]
+            garbled, broken = drv.counters["garbled"], drv.counters["incomplete_set"]
             r.slcan.garble(b"t08480102\r")  # parses, as a finger-1 frame 2 bytes long: dropped, no fault
             end = time.monotonic() + 5
-            while drv.counts["garbled"] == garbled and time.monotonic() < end:
-                drv.read_set(0.05)
-            assert drv.counts["garbled"] == garbled + 1 and drv.counts["bus_error"] == 2
-            assert drv.counts["incomplete_set"] == broken + 1  # it ends the set it fell into
+            while drv.counters["garbled"] == garbled and time.monotonic() < end:
+                drv.read(0.05)
+            assert drv.counters["garbled"] == garbled + 1 and drv.counters["bus_error"] == 2
+            assert drv.counters["incomplete_set"] == broken + 1  # it ends the set it fell into
             read_sets(drv, 5)
     finally:
         r.close()
@@ -306,14 +306,14 @@ def test_watchdog_zeroes_torque_and_reopens(rig: Rig) -> None:
         wait_for(lambda: rig.sim.torques()[0] == 50, timeout=5)
         rig.sim.silent = True
         run_until_degraded(drv)
-        assert drv.counts["watchdog"] >= 1 and drv.faults >= 1 and not drv.servo_on
+        assert drv.counters["watchdog"] >= 1 and drv.faults >= 1 and not drv.servo_on
         wait_for(lambda: not rig.sim.servo_on and rig.sim.periods == (0, 0, 0, 0), timeout=5)
         assert np.all(rig.sim.torques() == 0)
-        for _ in range(5):  # the silent hand does not answer: reopen fails, read_set never raises
-            assert drv.read_set(0.05) is None
+        for _ in range(5):  # the silent hand does not answer: reopen fails, read never raises
+            assert drv.read(0.05) is None
         rig.sim.silent = False
         recover(drv)
-        assert drv.state == "running" and drv.counts["reopen"] >= 1
+        assert drv.state == "running" and drv.counters["reopen"] >= 1
         assert not rig.sim.servo_on  # a fault leaves the servo off
 
 
@@ -322,7 +322,7 @@ def test_error_frame_is_a_fault(vrig: Rig) -> None:
         read_sets(drv, 2)
         vrig.sim.inject(can.Message(is_error_frame=True, arbitration_id=0x40))
         run_until_degraded(drv)
-        assert drv.counts["error_frame"] == 1
+        assert drv.counters["error_frame"] == 1
         recover(drv)
 
 
@@ -334,7 +334,7 @@ def test_no_hand_raises_or_degrades() -> None:
     drv.close()
     drv.open(strict=False)
     assert drv.state == "degraded"
-    assert drv.read_set(0.1) is None
+    assert drv.read(0.1) is None
     drv.close()
 
 
@@ -385,7 +385,7 @@ def test_simulator_process_over_slcan_and_dead_bus() -> None:
             end = time.monotonic() + 5
             last = first
             while time.monotonic() < end and last.position[1] - first.position[1] < 0.1:
-                js = drv.read_set(0.1)
+                js = drv.read(0.1)
                 if js is not None:
                     last = js
                     drv.send_torques(np.full(16, 200.0))
@@ -393,8 +393,8 @@ def test_simulator_process_over_slcan_and_dead_bus() -> None:
             assert sim.stop() == 0  # the hand process goes away: a dead bus
             run_until_degraded(drv)
             for _ in range(5):
-                assert drv.read_set(0.05) is None
-            assert drv.counts["bus_error"] + drv.counts["watchdog"] >= 1
+                assert drv.read(0.05) is None
+            assert drv.counters["bus_error"] + drv.counters["watchdog"] >= 1
         finally:
             drv.close()
 
@@ -406,7 +406,7 @@ def test_simulator_process_garbles_a_line_on_sigusr1() -> None:
             read_sets(drv, 5)
             os.kill(sim.pid, signal.SIGUSR1)
             run_until_degraded(drv)
-            assert drv.counts["bus_error"] == 1
+            assert drv.counters["bus_error"] == 1
             recover(drv)
             read_sets(drv, 5)
 

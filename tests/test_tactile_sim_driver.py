@@ -169,14 +169,14 @@ def test_faults_are_counted_by_reason_and_the_stream_goes_on() -> None:
     # Bursts count once per burst; counter gaps count frames (3 bad-checksum + 2 lost frames).
     assert drops.count("resync") == drops.count("checksum") == drops.count("unknown_frame") == 1
     assert drops.count("counter_gap") == 5
-    assert driver.drops.snapshot() == {"resync": 1, "checksum": 1, "unknown_frame": 1, "counter_gap": 5}
+    assert driver.counters.snapshot() == {"resync": 1, "checksum": 1, "unknown_frame": 1, "counter_gap": 5}
 
 
 def test_backlog_is_reported_and_skipped_to_the_newest_frame() -> None:
     with OptoForceSimulator(4, speed=100) as sim, driver_for(sim.url, speed=10) as driver:
         sample_where(driver, lambda s: True)
         sim.inject_backlog(200)
-        wait_for(lambda: driver.drops["behind"] >= 100, timeout=3)
+        wait_for(lambda: driver.counters["behind"] >= 100, timeout=3)
         # the pty passes the 200 frames in several chunks: read until the last one is through
         burst: list[Sample] = []
         deadline = time.monotonic() + 3.0
@@ -191,7 +191,7 @@ def test_consumer_that_lags_gets_the_newest_samples() -> None:
         OptoForceSimulator(4, speed=1000) as sim,
         driver_for(sim.url, queue_size=10) as driver,
     ):
-        wait_for(lambda: driver.drops["behind"] > 50, timeout=3)
+        wait_for(lambda: driver.counters["behind"] > 50, timeout=3)
         samples = driver.read_all(timeout=0)
         assert len(samples) <= 10
         assert (sim.counter - samples[-1].counter) % 65536 < 100
@@ -315,4 +315,4 @@ def test_a_hook_that_raises_does_not_end_the_reader() -> None:
         assert driver.wait_connected(5)
         sim.set_forces({"ring": [0, 0, -1.0]})
         assert sample_where(driver, lambda s: s.forces["ring"][2] > 0.5).port == 0
-        assert driver.drops["resync"] >= 1
+        assert driver.counters["resync"] >= 1

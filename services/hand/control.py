@@ -373,7 +373,7 @@ class HandControl:
 
     def run_once(self, timeout: float) -> JointSet | None:
         """Read one complete set; if servo is on, send one PD torque set. Returns the set."""
-        js = self.driver.read_set(timeout)
+        js = self.driver.read(timeout)
         self._apply_requests(js)
         if js is None:
             return None

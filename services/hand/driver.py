@@ -98,7 +98,7 @@ class _Assembly:
 class AllegroDriver(Closeable):
     """Context manager driving one Allegro v4 hand at ``device_id`` on a python-can bus.
 
-    ``read_set(timeout)`` returns complete position sets (paced by the hand's clock) and runs
+    ``read(timeout)`` returns complete position sets (paced by the hand's clock) and runs
     the watchdog; ``send_torques`` sends the 4 torque frames of one control step. On a fault
     (no complete set for ``watchdog_periods`` periods, an error frame, bus-off, any exception
     from the CAN library) the driver zeroes the torques, turns the servo off, stops the stream,
@@ -145,7 +145,7 @@ class AllegroDriver(Closeable):
         self.servo_on = False
         self.faults = 0
         self._drops = Drops(log, every=5.0)
-        self.counts = self._drops.counts  # read by the service; written by this driver's thread
+        self.counters = self._drops.counts  # read by the service; written by this driver's thread
         self._asm = _Assembly()
         self._seq = 0
         self._temps: np.ndarray | None = None
@@ -163,7 +163,7 @@ class AllegroDriver(Closeable):
         """Open the bus and run the start-up.
 
         With ``strict`` a failure raises a :class:`DriverError`; otherwise the driver stays
-        degraded and :meth:`read_set` keeps retrying with backoff (what a service wants).
+        degraded and :meth:`read` keeps retrying with backoff (what a service wants).
         """
         self._closed = False
         try:
@@ -236,7 +236,7 @@ class AllegroDriver(Closeable):
             try:
                 bus.send(msg, timeout=0.05)
             except Exception as exc:
-                self.counts["shutdown_send_failed"] += 1
+                self.counters["shutdown_send_failed"] += 1
                 log.debug("shutdown frame not sent: %s", _describe(exc))
         self._bus = None
         try:
@@ -253,7 +253,7 @@ class AllegroDriver(Closeable):
         self.servo_on = False
         info = self._ask(p.INFO, p.Info)
         if not isinstance(info, p.Info):
-            if self.counts["v3"]:
+            if self.counters["v3"]:
                 raise UnsupportedHand("frames with Allegro v3 ids on the bus; only v4 is supported")
             raise HandNotFound(f"no information reply from device {d} on {self.interface} {self.channel}")
         if info.generation == 3:
@@ -288,7 +288,7 @@ class AllegroDriver(Closeable):
                 raise BusFault("error frame on the bus during start-up")
             if not msg.is_rx:
                 raise AnotherDriver("frames sent from this host by another program: another driver running")
-            self.counts["drained"] += 1
+            self.counters["drained"] += 1
             self._classify(msg)
         log.warning("bus did not go quiet within %.1f s of stopping the stream", limit)
 
@@ -311,7 +311,7 @@ class AllegroDriver(Closeable):
 
     def _classify(self, msg: can.Message) -> p.Record | None:
         """Decode one received frame, counting and dropping what is not for us."""
-        self.counts["received"] += 1
+        self.counters["received"] += 1
         try:
             rec = p.decode_message(msg)
         except p.UnknownId as exc:
@@ -327,10 +327,10 @@ class AllegroDriver(Closeable):
                 self._break_set("a garbled position frame")
             return None
         if msg.arbitration_id & 0x3 != self.device_id:
-            self.counts["other_device"] += 1
+            self.counters["other_device"] += 1
             return None
         if isinstance(rec, p.Request):
-            self.counts["remote"] += 1
+            self.counters["remote"] += 1
             return None
         if isinstance(rec, p.HOST_RECORDS) or not msg.is_rx:
             self._drops.drop("foreign", f"host command 0x{msg.arbitration_id:03X} from another program")
@@ -366,7 +366,7 @@ class AllegroDriver(Closeable):
         asm.next = 0
         self._seq += 1
         raw = asm.raw.copy()
-        self.counts["sets"] += 1
+        self.counters["sets"] += 1
         return JointSet(
             stamp=time.time(),
             seq=self._seq,
@@ -379,7 +379,7 @@ class AllegroDriver(Closeable):
 
     # ------------------------------------------------------------ running
 
-    def read_set(self, timeout: float) -> JointSet | None:
+    def read(self, timeout: float) -> JointSet | None:
         """The next complete position set, or None after ``timeout`` s. Never raises on bus
         trouble: faults are handled here (degraded, zero torque, reopen with backoff)."""
         if self._closed:
@@ -471,7 +471,7 @@ class AllegroDriver(Closeable):
         return True
 
     def _fault(self, reason: str, text: str) -> None:
-        self.counts[reason] += 1
+        self.counters[reason] += 1
         self.faults += 1
         self.state, self.detail = "degraded", text
         self._drops.warn(reason, f"hand fault: {text}; torque zeroed, servo off, reopening")
@@ -479,14 +479,14 @@ class AllegroDriver(Closeable):
         self._retry.schedule()
 
     def _reopen(self) -> None:
-        self.counts["reopen"] += 1
+        self.counters["reopen"] += 1
         try:
             self._open_bus()
             self._startup()
         except Exception as exc:
             self.state, self.detail = "degraded", f"reopen failed: {_describe(exc)}"
             self._drops.warn("reopen_failed", f"hand reopen failed: {exc}")
-            self.counts["reopen_failed"] += 1
+            self.counters["reopen_failed"] += 1
             self._safe_stop()
             self._retry.schedule()
             return

@@ -135,7 +135,7 @@ class _Bookkeeper:
         if now < self._next:
             return
         self._next = now + _BOOKKEEPING_S
-        for name, value in list(self.driver.counts.items()):
+        for name, value in list(self.driver.counters.items()):
             delta = value - self._seen.get(name, 0)
             if delta <= 0:
                 continue

@@ -353,7 +353,7 @@ class OptoForceDriver(Closeable):
         self.serial_timeout = serial_timeout
         self._on_drop = on_drop
         self._on_state_hook = on_state
-        self.drops = Drops(log)
+        self.counters = Drops(log)
         self._placeholder_warned: set[str] = set()
         self._stop = threading.Event()
         self._queue: collections.deque[Sample] = collections.deque()
@@ -521,9 +521,9 @@ class OptoForceDriver(Closeable):
 
     def _drop(self, reason: str, detail: str) -> None:
         if self._on_drop is None:
-            self.drops.drop(reason, detail)
+            self.counters.drop(reason, detail)
             return
-        self.drops.count(reason)  # the consumer's hook counts and logs it in its own words
+        self.counters.count(reason)  # the consumer's hook counts and logs it in its own words
         try:
             self._on_drop(reason, detail)
         except Exception:  # a consumer's hook must not end a reader thread
