@@ -30,7 +30,7 @@ from scipy.spatial.transform import Rotation
 from common.kinematics import SensorMount
 from common.messages import FINGERS
 from common.session import add_zenoh_args, zenoh_options
-from common.settings import rig_name
+from common.settings import load_yaml, rig_name
 from services.calibrate import fit
 from services.calibrate.link import RigError, RigLink
 from services.quality.core.contacts import ContactModel
@@ -483,12 +483,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.press > 0:
             raise ValueError(f"--press: expected newtons > 0, got {args.press}")
         path = Path(args.quality_config) if args.quality_config else ROOT / "config" / "quality.yaml"
-        try:
-            quality = yaml.safe_load(path.read_text()) or {}
-        except (OSError, yaml.YAMLError) as exc:
-            raise ValueError(f"--quality-config: cannot read {str(path)!r} ({exc.__class__.__name__})") from None
-        if not isinstance(quality, dict):
-            raise ValueError(f"--quality-config: {str(path)!r} is not a mapping")
+        quality = load_yaml(path, "--quality-config")
         contact = _contact_model(quality)
     except ValueError as exc:
         print(f"graspq calibrate: error: {exc}", file=sys.stderr)
