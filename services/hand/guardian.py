@@ -8,8 +8,9 @@ and, when the child ends for any reason, opens the same bus and sends the docume
 whatever ended the service may still be there, so a restart is the supervisor's call). The child
 gets SIGTERM when the guardian dies (PR_SET_PDEATHSIG) and then stops cleanly, zeroing the hand
 itself. A service that hangs without dying is treated as dead: its control loop beats on a pipe
-(:mod:`services.hand.heartbeat`), and after ``hang_timeout_s`` without a beat the guardian kills
-it with SIGKILL and zeroes the hand. Linux only (prctl); docs/hand.md has the measured times.
+(:mod:`services.hand.heartbeat`), and after ``hang_timeout_s`` without a beat while the hand may
+hold torque, the guardian kills it with SIGKILL and zeroes the hand. Linux only (prctl);
+docs/hand.md has the measured times.
 """
 
 from __future__ import annotations
