@@ -251,3 +251,16 @@ def test_bad_flags_exit_2_with_one_sentence(args: list[str], field: str) -> None
     assert out.returncode == 2
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and field in lines[0]
+
+
+def test_the_can_backends_offered_are_python_cans() -> None:
+    """Every ``--interface`` graspq accepts is one python-can has, and its IP-multicast one is not."""
+    import can
+
+    from services.hand.service import INTERFACES
+
+    assert "slcan" in INTERFACES and "socketcan" in INTERFACES and "virtual" in INTERFACES
+    assert set(INTERFACES) <= can.interfaces.VALID_INTERFACES
+    assert not any("multicast" in name for name in INTERFACES)
+    # what is left out of python-can's list is its IP-multicast backend and nothing else
+    assert all("multicast" in name for name in can.interfaces.VALID_INTERFACES - set(INTERFACES))

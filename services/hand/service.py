@@ -33,8 +33,15 @@ from .simulator import AllegroSimulator
 
 log = logging.getLogger(__name__)
 
-#: python-can's own list of backends, less udp_multicast: graspq never sends UDP multicast
-INTERFACES = tuple(sorted(can.interfaces.VALID_INTERFACES - {"udp_multicast"}))
+#: the python-can backends that reach a CAN bus through an adapter, a kernel socket or a host
+#: process (the IP-multicast backend is left out: graspq's traffic stays on its own links), as far
+#: as the installed python-can has them
+CAN_BACKENDS = (
+    "canalystii", "cantact", "etas", "gs_usb", "iscan", "ixxat", "kvaser", "neousys", "neovi", "nican", "nixnet",
+    "pcan", "robotell", "seeedstudio", "serial", "slcan", "socketcan", "socketcand", "systec", "usb2can", "vector",
+    "virtual",
+)  # fmt: skip
+INTERFACES = tuple(name for name in CAN_BACKENDS if name in can.interfaces.VALID_INTERFACES)
 #: driver counters that are dropped frames (reported under "dropped" with these reasons)
 DROP_REASONS = ("unknown_id", "garbled", "v3", "foreign", "incomplete_set", "remote", "other_device")
 _BOOKKEEPING_S = 0.25
