@@ -26,20 +26,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from common.messages import ENCODING
 from services.quality.warm_up import warm_up
 from tests.helpers import client, query_map
-from tests.netlab import DEVICES, LoopbackRig, MetricsLog
+from tests.netlab import DEVICES, GRASP, LoopbackRig, MetricsLog
 
 RIG = "soak"
 WARMUP_S = 15.0
 QUERIES = len(DEVICES) + 4  # a second: each status, latest, history, evaluate
-GRASP = {
-    "mu": 0.5,
-    "edges": 6,
-    "contacts": [
-        {"position": [1, 0, 0], "normal": [-1, 0, 0]},
-        {"position": [-0.5, 0.866, 0], "normal": [0.5, -0.866, 0]},
-        {"position": [-0.5, -0.866, 0], "normal": [0.5, 0.866, 0]},
-    ],
-}
 
 
 def children(pid: int) -> list[int]:

@@ -21,7 +21,6 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from types import TracebackType
 from typing import Any
 
 from common.lifecycle import Closeable
@@ -94,7 +93,7 @@ class Host:
 
 
 @dataclass
-class Lab:
+class Lab(Closeable):
     """A router namespace and one namespace per host, each host on its own /30 to the router.
 
     ``delay_ms`` puts a netproxy on each link (hosts connect to it and it forwards to the router
@@ -122,14 +121,6 @@ class Lab:
             self.close()
             raise
         return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     def _ns(self, name: str) -> str:
         sh("ip", "netns", "add", name)
@@ -263,6 +254,16 @@ def state_env(directory: str) -> dict[str, str]:
 
 # the whole rig on loopback --------------------------------------------------------------
 DEVICES = ("hand", "tactile", "tracker")
+#: an ``evaluate`` request with a known answer: three contacts on a unit circle, pushing inwards
+GRASP = {
+    "mu": 0.5,
+    "edges": 6,
+    "contacts": [
+        {"position": [1, 0, 0], "normal": [-1, 0, 0]},
+        {"position": [-0.5, 0.866, 0], "normal": [0.5, -0.866, 0]},
+        {"position": [-0.5, -0.866, 0], "normal": [0.5, 0.866, 0]},
+    ],
+}
 
 
 class LoopbackRig:

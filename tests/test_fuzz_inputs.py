@@ -25,7 +25,7 @@ from hypothesis import strategies as st
 
 from common.messages import ENCODING, FINGERS, Forces, Joints, Pose, unpack_map
 from tests.helpers import Proc, client, query_map, service_status, wait_for
-from tests.netlab import DEVICES, LoopbackRig, MetricsLog, answers
+from tests.netlab import DEVICES, GRASP, LoopbackRig, MetricsLog, answers
 
 pytestmark = [pytest.mark.core, pytest.mark.timeout(1200)]
 
@@ -33,15 +33,6 @@ RIG = "fuzz"
 EXAMPLES = int(os.environ.get("FUZZ_EXAMPLES", "200"))
 REPLY_TIMEOUT = 10.0  # s a query may take to answer (a tare waits for the sensor)
 
-GRASP = {
-    "mu": 0.5,
-    "edges": 6,
-    "contacts": [
-        {"position": [1, 0, 0], "normal": [-1, 0, 0]},
-        {"position": [-0.5, 0.866, 0], "normal": [0.5, -0.866, 0]},
-        {"position": [-0.5, -0.866, 0], "normal": [0.5, 0.866, 0]},
-    ],
-}
 #: a valid payload per key, for the wrong-type strategy to break one field of
 TEMPLATES: dict[str, Any] = {
     "hand/target": {"pose": "open"},
