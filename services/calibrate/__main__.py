@@ -51,8 +51,11 @@ MOUNT_RMS_TOL = 0.001  # m: touches of one finger that disagree by more than thi
 MANUAL_TIMEOUT = 60.0  # s a person has for each press
 TOUCH = 0.1  # N: the simulated probe touches (five times the sensor noise)
 SIM_ATTEMPTS = 5  # tries per simulated press
-APPROACH = 0.008  # m: the simulated probe starts this far outside the dome the config expects
-PRESS_STEP = 0.0003  # m the simulated probe moves in per step once it touches ...
+APPROACH = 0.008  # m: the simulated probe starts this far outside the dome the config expects ...
+AIMED_APPROACH = 0.003  # ... or a fitted mount expects (the second round of presses)
+REFINE_MM, REFINE_DEG = 0.5, 5.0  # a first fit this far from the aim is pressed again around it
+PRESS_STEP = 0.0003  # m the simulated probe moves in per step once it touches (first step) ...
+MIN_PRESS_STEP, MAX_PRESS_STEP = 0.00005, 0.0006  # m, the bounds of the later steps ...
 PRESS_SETTLE = 0.2  # s ... and the time each step is given
 STEADY = 0.003  # rad: joints that moved less than this in 0.25 s have settled
 FRESH = 0.5  # s: joints older than this are not the hand's current posture
@@ -74,6 +77,7 @@ class Setup:
     fingers: list[str]
     report: dict[str, Any] = field(default_factory=dict)
     touches: list[fit.Touch] = field(default_factory=list)
+    aim: dict[str, SensorMount] = field(default_factory=dict)  # simulated presses aim here, not the config
 
     @property
     def reach(self) -> float:
@@ -94,22 +98,27 @@ def _hold_open(setup: Setup) -> None:
 def press(setup: Setup, finger: str, direction: tuple[float, float, float], what: str) -> fit.Touch | None:
     """One steady press of ``finger``'s dome on the probe from ``direction`` (sensor frame, as the
     configured mount has it); None when no press came."""
-    return _press_sim(setup, finger, direction) if setup.sim else _press_by_hand(setup, finger, what)
+    return _press_sim(setup, finger, direction, what) if setup.sim else _press_by_hand(setup, finger, what)
 
 
-def _press_sim(setup: Setup, finger: str, direction: tuple[float, float, float]) -> fit.Touch | None:
+def _press_sim(setup: Setup, finger: str, direction: tuple[float, float, float], what: str) -> fit.Touch | None:
     """The probe walked onto the dome by ``sim/scene``; tried again when no press came or the
     finger ended far from where it started."""
     for attempt in range(1, SIM_ATTEMPTS + 1):
         q = _steady_hand(setup)
         if q is None:
-            print(f"  {finger}: try {attempt}: the hand did not come to rest with the servo on", flush=True)
+            print(f"  {finger} {what}: try {attempt}: the hand did not come to rest with the servo on", flush=True)
             continue
-        touch = _walk_probe(setup, finger, direction, q)
+        touch, touched = _walk_probe(setup, finger, direction, q)
+        if not touched:  # the path is the same on every try: trying again cannot help
+            print(f"  {finger} {what}: the probe never touched the dome on that path", flush=True)
+            setup.link.place_probe(None)
+            return None
         moved = float(np.max(np.abs(setup.link.current_joints() - q)))
         if touch is not None and moved < HELD:
             return touch
-        print(f"  {finger}: try {attempt}: {'the finger let go' if touch else 'no press'}, trying again", flush=True)
+        why = "the finger let go" if touch else "no press"
+        print(f"  {finger} {what}: try {attempt}: {why}, trying again", flush=True)
         setup.link.place_probe(None)
         time.sleep(0.3)
     return None
@@ -159,15 +168,20 @@ def _steady_hand(setup: Setup) -> np.ndarray | None:
     return None
 
 
-def _walk_probe(setup: Setup, finger: str, direction: tuple[float, float, float], q: np.ndarray) -> fit.Touch | None:
+def _walk_probe(
+    setup: Setup, finger: str, direction: tuple[float, float, float], q: np.ndarray
+) -> tuple[fit.Touch | None, bool]:
     """Bring the ball in along ``direction`` towards the dome centre the config expects: quickly
     until it touches, then in small steps, each given time to settle (the finger's position loop
     yields to the press), until the press holds above ``press``. While the servo is off (a
-    hand fault) the probe waits where it is: a limp finger only gives way."""
+    hand fault) the probe waits where it is: a limp finger only gives way. Returns the touch
+    (None when no steady press came) and whether the probe touched at all."""
     link, i = setup.link, FINGERS.index(finger)
-    sensor = setup.contact.hand.sensor_frames(q, setup.mounts())[i]
+    aimed = finger in setup.aim
+    mounts = {**setup.mounts(), **setup.aim}
+    sensor = setup.contact.hand.sensor_frames(q, mounts)[i]
     along = sensor[:3, :3] @ np.asarray(direction)
-    distance = setup.reach + APPROACH
+    distance = setup.reach + (AIMED_APPROACH if aimed else APPROACH)
     stop = setup.probe_radius + 0.0005  # never past the dome centre
     while distance > stop:  # approach
         link.place_probe(sensor[:3, 3] + distance * along)
@@ -176,18 +190,34 @@ def _walk_probe(setup: Setup, finger: str, direction: tuple[float, float, float]
         if f is not None and float(np.linalg.norm(f)) > TOUCH:
             break
         distance -= 0.0004
+    else:
+        link.place_probe(None)
+        return None, False
     deadline = time.monotonic() + PRESS_TIMEOUT
+    last: tuple[float, float] | None = None  # (distance, force) of the step before
     while distance > stop and time.monotonic() < deadline:  # press
         link.wait(PRESS_SETTLE)
         held = float(np.linalg.norm(link.mean_forces(0.05).get(finger, 0.0)))
         if not _keep_servo(setup):
             continue
         if held > setup.press:
-            return _measure(setup, finger, lambda: link.place_probe(None))
-        distance -= PRESS_STEP if held < setup.press / 3 else PRESS_STEP / 3
+            return _measure(setup, finger, lambda: link.place_probe(None)), True
+        step = _press_step(setup.press, held, distance, last)
+        last = (distance, held)
+        distance -= step
         link.place_probe(sensor[:3, 3] + distance * along)
     link.place_probe(None)
-    return None
+    return None, True
+
+
+def _press_step(press: float, held: float, distance: float, last: tuple[float, float] | None) -> float:
+    """How far the probe moves in next: the secant through the step before aims at 1.5 x the press
+    (the finger's own give makes the effective stiffness unknown), within 0.05-0.6 mm per step."""
+    step = PRESS_STEP
+    if last is not None and held > last[1] and last[0] > distance:
+        stiffness = (held - last[1]) / (last[0] - distance)  # N/m over the step before
+        step = (1.5 * press - held) / stiffness
+    return min(max(step, MIN_PRESS_STEP), MAX_PRESS_STEP)
 
 
 def _press_by_hand(setup: Setup, finger: str, what: str) -> fit.Touch | None:
@@ -335,13 +365,22 @@ def step_mounts(setup: Setup) -> bool:
     names = ("straight on", "from +x", "from -x", "from +y", "from -y")
     for finger in setup.fingers:
         touches = [t for d, n in zip(DIRECTIONS, names, strict=True) if (t := press(setup, finger, d, n))]
-        setup.touches += touches
         if len(touches) < fit.MIN_TOUCHES:
             print(f"FAIL {finger}: {len(touches)} press(es) of 5: is the probe tracked and in reach?", flush=True)
             ok = False
             continue
         before = fit.contact_errors(touches, mounts[finger], palm, setup.contact.dome_radius, setup.probe_radius)
         result = fit.fit_mount(touches, mounts[finger], palm, setup.reach)
+        moved, turned = fit.mount_difference(mounts[finger], result.mount)
+        if setup.sim and (moved * 1000 > REFINE_MM or turned > REFINE_DEG):
+            # presses aimed by a wrong mount land on one side of the real dome, and a centre fitted
+            # from them is poorly pinned: press again from the five sides of the fitted dome
+            print(f"  {finger}: the dome is {moved * 1000:.1f} mm and {turned:.0f} deg from where the presses"
+                  " aimed: pressing again around the fitted dome", flush=True)  # fmt: skip
+            setup.aim[finger] = result.mount
+            touches += [t for d, n in zip(DIRECTIONS, names, strict=True) if (t := press(setup, finger, d, n))]
+            result = fit.fit_mount(touches, result.mount, palm, setup.reach)
+        setup.touches += touches
         after = fit.contact_errors(touches, result.mount, palm, setup.contact.dome_radius, setup.probe_radius)
         moved, turned = fit.mount_difference(mounts[finger], result.mount)
         fitted[finger] = result.mount
@@ -511,6 +550,10 @@ def main(argv: list[str] | None = None) -> int:
             if args.sim:
                 link.place_probe(None)
             out.mkdir(parents=True, exist_ok=True)
+            setup.report["presses"] = [  # the raw presses: a fit can be run again offline
+                {"finger": t.finger, "distal": t.distal.tolist(), "probe": t.probe.tolist(), "force": t.force.tolist()}
+                for t in setup.touches
+            ]
             (out / "calibration.json").write_text(json.dumps(setup.report, indent=1, default=float))
             print(f"{'all checks passed' if ok else 'some checks FAILED'}; measurements in {out / 'calibration.json'}")
             return EXIT_OK if ok else EXIT_FAILED

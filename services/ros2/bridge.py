@@ -129,7 +129,10 @@ class RosPublisher:
         self.key = topic_key(node.domain, topic, typename, self.type_hash)
         self.token = node.entity(PUBLISHER, topic, typename, self.type_hash)
         self.gid = gid(self.token)
-        self._seq = itertools.count(1)  # rmw_zenoh starts at 1; next() on a count is atomic
+        self._seq = itertools.count(1)  # rmw_zenoh starts at 1
+        # numbering and sending under one lock: callbacks on two Zenoh threads (pose and metrics
+        # both feed /tf) could otherwise send sequence 2 before 1, which a ROS subscriber reads as loss
+        self._send = threading.Lock()
         qos = node.qos
         reliable = qos.reliability == "reliable"
         options: dict[str, Any] = {
@@ -159,8 +162,9 @@ class RosPublisher:
         node.service.declare(session.liveliness().declare_token(self.token))
 
     def put(self, payload: bytes) -> None:
-        attachment = Attachment(next(self._seq), time.time_ns(), self.gid).encode()
-        self._pub.put(payload, attachment=attachment)
+        with self._send:
+            attachment = Attachment(next(self._seq), time.time_ns(), self.gid).encode()
+            self._pub.put(payload, attachment=attachment)
 
 
 class RosNode:
