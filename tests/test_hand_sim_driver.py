@@ -572,3 +572,29 @@ def test_world_hooks_external_torque_and_blocker() -> None:
         assert q[5] > 0.3  # the middle finger is free
         sim.set_external_torque(None)
         sim.set_joint_blocker(None)
+
+
+def test_a_servo_the_hand_turned_off_is_latched_and_sent_again(vrig: Rig) -> None:
+    """The hand reports its servo off while the driver commands torque (a lost servo frame, or the
+    hand's own timeout): a fault, latched until a servo put, which sends the servo frame again."""
+    with vrig.driver(poll_interval=0.1) as drv:
+        ctl = HandControl(drv, load_settings())
+        ctl.request_servo(True)
+        ctl.request_target("home")
+        control_steps(ctl, 50)
+        assert drv.servo_on and vrig.sim.servo_on and drv.counters["servo_lost"] == 0
+        with vrig.sim._lock:
+            vrig.sim.servo_on = False  # behind the driver's back
+        end = time.monotonic() + 5
+        while drv.servo_on and time.monotonic() < end:
+            ctl.run_once(0.05)
+        control_steps(ctl, 5)
+        assert drv.counters["servo_lost"] == 1 and not drv.servo_on
+        assert ctl.fault is not None and "servo off" in ctl.fault and not ctl.servo_requested
+        frames = vrig.sim.counts["torque_frames"]
+        control_steps(ctl, 20)
+        assert vrig.sim.counts["torque_frames"] == frames  # nothing sent until a new servo on
+        ctl.request_servo(True)
+        control_steps(ctl, 50)
+        assert drv.servo_on and vrig.sim.servo_on and ctl.fault is None
+        assert vrig.sim.counts["torque_frames"] > frames and drv.counters["servo_lost"] == 1

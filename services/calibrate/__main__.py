@@ -62,6 +62,8 @@ FRESH = 0.5  # s: joints older than this are not the hand's current posture
 STEADY_TIMEOUT = 10.0  # s a press may take to come to rest
 PRESS_TIMEOUT = 30.0  # s the simulated probe may take to reach a press
 SERVO_LOST = 2.0  # s after a servo put the hand may still report the servo off (it is polled each 1 s)
+#: m the probe may move during a press's window: placed by the world, or held by a person
+PROBE_STILL = {True: 0.0001, False: 0.0005}
 HELD = 0.15  # rad: a finger that moved more than this during a press was let go (servo off)
 
 
@@ -109,8 +111,8 @@ def _press_sim(setup: Setup, finger: str, direction: tuple[float, float, float],
         if q is None:
             print(f"  {finger} {what}: try {attempt}: the hand did not come to rest with the servo on", flush=True)
             continue
-        touch, touched = _walk_probe(setup, finger, direction, q)
-        if not touched:  # the path is the same on every try: trying again cannot help
+        touch, again = _walk_probe(setup, finger, direction, q)
+        if not again:  # the path is the same on every try: trying again cannot help
             print(f"  {finger} {what}: the probe never touched the dome on that path", flush=True)
             setup.link.place_probe(None)
             return None
@@ -175,7 +177,8 @@ def _walk_probe(
     until it touches, then in small steps, each given time to settle (the finger's position loop
     yields to the press), until the press holds above ``press``. While the servo is off (a
     hand fault) the probe waits where it is: a limp finger only gives way. Returns the touch
-    (None when no steady press came) and whether the probe touched at all."""
+    (None when no steady press came) and whether another try may help (the probe touched, or
+    the servo went off meanwhile)."""
     link, i = setup.link, FINGERS.index(finger)
     aimed = finger in setup.aim
     mounts = {**setup.mounts(), **setup.aim}
@@ -183,21 +186,29 @@ def _walk_probe(
     along = sensor[:3, :3] @ np.asarray(direction)
     distance = setup.reach + (AIMED_APPROACH if aimed else APPROACH)
     stop = setup.probe_radius + 0.0005  # never past the dome centre
-    while distance > stop:  # approach
+    deadline = time.monotonic() + PRESS_TIMEOUT
+    faulted = False  # a limp finger gives way: a path walked meanwhile may miss, so it is tried again
+    while distance > stop:  # approach, each step seen before the next
         link.place_probe(sensor[:3, 3] + distance * along)
-        time.sleep(0.05)
-        f = link.newest_force(finger)
-        if f is not None and float(np.linalg.norm(f)) > TOUCH:
+        pressed = _touching(link, finger)
+        if not _keep_servo(setup):
+            faulted = True
+            if time.monotonic() > deadline:
+                break
+            continue  # the probe waits where it is
+        if pressed > TOUCH:
             break
         distance -= 0.0004
     else:
         link.place_probe(None)
-        return None, False
+        return None, faulted
+    if time.monotonic() > deadline:
+        link.place_probe(None)
+        return None, True
     deadline = time.monotonic() + PRESS_TIMEOUT
     last: tuple[float, float] | None = None  # (distance, force) of the step before
     while distance > stop and time.monotonic() < deadline:  # press
-        link.wait(PRESS_SETTLE)
-        held = float(np.linalg.norm(link.mean_forces(0.05).get(finger, 0.0)))
+        held = _touching(link, finger, PRESS_SETTLE)
         if not _keep_servo(setup):
             continue
         if held > setup.press:
@@ -208,6 +219,17 @@ def _walk_probe(
         link.place_probe(sensor[:3, 3] + distance * along)
     link.place_probe(None)
     return None, True
+
+
+def _touching(link: RigLink, finger: str, settle: float = 0.03) -> float:
+    """How hard ``finger`` presses the probe (N) after ``settle`` s: the world's own contact force
+    where the world publishes it (the probe is placed there only), else the newest forces. The
+    forces still give every measured press (``_measure``)."""
+    true = link.true_press(finger, settle)
+    if true is not None:
+        return true
+    f = link.force_after(finger, time.monotonic())
+    return 0.0 if f is None else float(np.linalg.norm(f))
 
 
 def _press_step(press: float, held: float, distance: float, last: tuple[float, float] | None) -> float:
@@ -246,20 +268,33 @@ def _measure(setup: Setup, finger: str, release: Any) -> fit.Touch | None:
     link, i = setup.link, FINGERS.index(finger)
     deadline = time.monotonic() + STEADY_TIMEOUT
     found: tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]] | None = None
+    why = "the hand did not hold still"
     while found is None and time.monotonic() < deadline:
         link.wait(SETTLE)
         if setup.sim and not _keep_servo(setup):
+            why = "the servo was off"
             continue  # servo on again and the window once the finger is back: no put comes between
-        before = link.current_joints()
+        before, probe = link.current_joints(), link.current_pose()[0]
         forces = link.mean_forces(MEASURE)
-        after = link.current_joints()
-        held = not setup.sim or _servo_on(setup)
-        if float(np.max(np.abs(after - before))) < STEADY and finger in forces and link.joints_age() < FRESH and held:
-            found = ((before + after) / 2.0, link.current_pose()[0], forces)
+        after, probe_after = link.current_joints(), link.current_pose()[0]
+        true = link.true_press(finger, 0.0)  # a lagging tactile stream still shows the press before
+        moved = float(np.max(np.abs(after - before)))
+        if moved >= STEADY or link.joints_age() >= FRESH:
+            why = f"the hand did not hold still (joints moved {moved:.4f} rad, {link.joints_age():.2f} s old)"
+        elif setup.sim and not _servo_on(setup):
+            why = "the servo was off"
+        elif finger not in forces:
+            why = "no forces"
+        elif true is not None and abs(float(np.linalg.norm(forces[finger])) - true) >= 0.2 * true:
+            why = f"the forces lag the press ({np.linalg.norm(forces[finger]):.2f} N read, {true:.2f} N pressed)"
+        elif float(np.linalg.norm(probe_after - probe)) >= PROBE_STILL[setup.sim]:  # a lagging tracker too
+            why = f"the probe moved {np.linalg.norm(probe_after - probe) * 1000:.2f} mm"
+        else:
+            found = ((before + after) / 2.0, (probe + probe_after) / 2.0, forces)
     release()
     time.sleep(0.15)
     if found is None:
-        print(f"  {finger}: skipped, the hand did not hold still", flush=True)
+        print(f"  {finger}: skipped, {why}", flush=True)
         return None
     q, position, forces = found
     if float(np.linalg.norm(forces[finger])) < setup.press / 2:

@@ -47,6 +47,7 @@ class RigLink(Closeable):
         self.servo_put_at = 0.0  # time.monotonic() of the newest servo-on put
         self.pose: tuple[np.ndarray, np.ndarray] | None = None  # position, quaternion wxyz
         self.clock: float | None = None  # the simulated world's clock (sim/truth), simulated rigs only
+        self.pressed: dict[str, float] = {}  # ... and its contact force per finger, N (sim/truth)
         self._subs = [
             self.session.declare_subscriber(self.keys.forces, self._guard(self._on_forces)),
             self.session.declare_subscriber(self.keys.joints, self._guard(self._on_joints)),
@@ -83,10 +84,16 @@ class RigLink(Closeable):
             self.pose = (np.asarray(msg.position), np.asarray(msg.orientation))
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
-        clock = unpack_map(sample.payload.to_bytes()).get("clock")
-        if isinstance(clock, int | float):
-            with self._lock:
+        truth = unpack_map(sample.payload.to_bytes())
+        clock, contacts = truth.get("clock"), truth.get("contacts")
+        pressed = {}
+        for c in contacts if isinstance(contacts, list) else []:
+            if isinstance(c, dict) and isinstance(c.get("finger"), str) and isinstance(c.get("force"), list):
+                pressed[c["finger"]] = float(np.linalg.norm(np.asarray(c["force"], dtype=np.float64)))
+        with self._lock:
+            if isinstance(clock, int | float):
                 self.clock = float(clock)
+            self.pressed = pressed
 
     def wait(self, seconds: float) -> None:
         """``seconds`` of the simulated world's time where there is one (a busy host slows it
@@ -115,6 +122,26 @@ class RigLink(Closeable):
         raise RigError(
             f"no {', '.join(missing)} within {timeout:.0f} s: are those services up on rig {self.keys.rig!r}?"
         )
+
+    def true_press(self, finger: str, seconds: float = 0.03) -> float | None:
+        """Simulated rigs: the world's own contact force on ``finger`` (N) after ``seconds`` of its
+        time, None without a world. A busy host delays the tactile stream by up to seconds, so a
+        probe walked in by the forces alone passes the dome before they show the touch."""
+        self.wait(seconds)
+        with self._lock:
+            return None if self.clock is None else self.pressed.get(finger, 0.0)
+
+    def force_after(self, finger: str, since: float, timeout: float = STALL) -> np.ndarray | None:
+        """The first force of ``finger`` received after ``since`` (time.monotonic()); waits for it
+        up to ``timeout`` s (a busy host delays the stream: an older sample shows an older press)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            with self._lock:
+                if self.forces and self.forces[-1][0] > since:
+                    return self.forces[-1][1].get(finger)
+            if time.monotonic() > deadline:
+                return None
+            time.sleep(0.005)
 
     def newest_force(self, finger: str) -> np.ndarray | None:
         with self._lock:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,6 +23,11 @@ from . import protocol as p
 
 log = logging.getLogger(__name__)
 
+#: s a frame may take to go out before the send is a bus fault. Not shorter: pyserial (python-can's
+#: slcan) raises "Write timeout" after a complete write once its deadline has passed, so a host that
+#: preempts this process for longer than the timeout faults a healthy hand (at 0.05 s, beside two
+#: CPU hogs, about one fault every 5 s)
+SEND_TIMEOUT = 0.25
 #: frames read past a watchdog expiry (already queued) before the missing set counts as a fault
 _GRACE_FRAMES = 64
 #: periods this driver still listens past a watchdog expiry before the missing set counts as a fault
@@ -155,6 +161,12 @@ class AllegroDriver(Closeable):
         self._grace = 0
         self._grace_end = 0.0
         self._next_poll = 0.0
+        # time.monotonic() of the info requests not yet answered, and of the one the newest status
+        # answers (replies come in order; a lost reply pairs later ones with older requests, which
+        # only delays the servo check below)
+        self._polls: deque[float] = deque(maxlen=8)
+        self._status_asked_at = 0.0
+        self._servo_sent_at = float("inf")  # the newest servo-on frame
         self._closed = True
 
     # ------------------------------------------------------------ lifecycle
@@ -214,7 +226,7 @@ class AllegroDriver(Closeable):
         if self._bus is None:
             raise BusFault("bus is closed")
         try:
-            self._bus.send(msg, timeout=0.05)
+            self._bus.send(msg, timeout=SEND_TIMEOUT)
         except Exception as exc:
             raise BusFault(f"send failed: {_describe(exc)}") from exc
 
@@ -234,7 +246,7 @@ class AllegroDriver(Closeable):
         d = self.device_id
         for msg in [*p.torque_frames(np.zeros(16), d), p.servo(False, d), p.set_period(0, 0, 0, 0, d)]:
             try:
-                bus.send(msg, timeout=0.05)
+                bus.send(msg, timeout=SEND_TIMEOUT)
             except Exception as exc:
                 self.counters["shutdown_send_failed"] += 1
                 log.debug("shutdown frame not sent: %s", _describe(exc))
@@ -246,6 +258,7 @@ class AllegroDriver(Closeable):
 
     def _startup(self) -> None:
         self.state = "starting"
+        self._polls.clear()
         d = self.device_id
         self._send(p.set_period(0, 0, 0, 0, d))  # stop a stream left by a process that died
         self._drain()
@@ -341,9 +354,31 @@ class AllegroDriver(Closeable):
             self._temps[4 * rec.finger : 4 * rec.finger + 4] = rec.celsius
         elif isinstance(rec, p.Info):
             self._palm, self._status = rec.palm_temperature, rec.status
+            self._status_asked_at = self._polls.popleft() if self._polls else 0.0
+            self._check_servo()
         elif isinstance(rec, p.Status):
             self._status = rec.status
+            self._status_asked_at = time.monotonic()
+            self._check_servo()
         return rec
+
+    def _check_servo(self) -> None:
+        """The hand reports its servo off while this driver commands torque: the servo frame was
+        lost, or the hand turned it off itself (its own communication timeout after this host
+        stalled, a temperature fault). The torques go nowhere; latched like a fault, so a new
+        servo-on put is needed (and sends the servo frame again)."""
+        status = self._status
+        if not self.servo_on or status is None or status.servo_on or self._status_asked_at <= self._servo_sent_at:
+            return
+        self.counters["servo_lost"] += 1
+        self.faults += 1
+        self.detail = f"the hand reports its servo off (status 0x{status.raw:02X})"  # the bus itself is fine
+        self._drops.warn("servo_lost", f"hand fault: {self.detail}; servo off until a new servo-on request")
+        self.servo_on = False
+        try:
+            self._send(p.servo(False, self.device_id))  # the hand and the driver agree again
+        except BusFault as exc:
+            self._fault("bus_error", str(exc))
 
     def _break_set(self, why: str) -> None:
         """End the partial set: a frame of it was lost. Frames up to the next finger 0 are skipped."""
@@ -401,6 +436,7 @@ class AllegroDriver(Closeable):
                 if now >= self._next_poll:
                     self._next_poll = now + self.poll_interval
                     self._send(p.request(p.INFO, self.device_id))
+                    self._polls.append(now)
                     for f in range(4):
                         self._send(p.request(p.TEMPERATURE + f, self.device_id))
                 wd_left = self._last_set + self.watchdog_s - now
@@ -468,6 +504,9 @@ class AllegroDriver(Closeable):
             self._fault("bus_error", str(exc))
             return not on
         self.servo_on = on
+        self._servo_sent_at = time.monotonic() if on else float("inf")
+        if on and self.state == "running":
+            self.detail = ""
         return True
 
     def _fault(self, reason: str, text: str) -> None:
@@ -494,5 +533,8 @@ class AllegroDriver(Closeable):
 
 
 def _describe(exc: BaseException) -> str:
-    """``ValueError: invalid literal...``: the type says more than the message for library errors."""
-    return f"{type(exc).__name__}: {exc}"
+    """``ValueError: invalid literal...``: the type says more than the message for library errors;
+    with the cause a library wrapped (python-can's slcan wraps pyserial's write timeout)."""
+    cause = exc.__cause__ or exc.__context__
+    text = f"{type(exc).__name__}: {exc}"
+    return f"{text} ({type(cause).__name__}: {cause})" if cause is not None else text

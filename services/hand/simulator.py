@@ -39,6 +39,8 @@ HARD_UPPER = UPPER + SAFETY_MARGIN
 AMBIENT_C = 35.0
 #: longest joint integration step (s)
 PHYSICS_DT = 0.003
+#: host frames taken in between two steps at most (a set of torques is 4)
+MAX_FRAMES_PER_STEP = 256
 HEAT_C_AT_FULL_SCALE = 40.0  # steady-state rise of a joint held at full torque
 THERMAL_TAU_S = 60.0
 THROTTLE_C = 70.0
@@ -354,8 +356,19 @@ class AllegroSimulator(Closeable):
                 log.debug("simulator recv failed: %s", exc)
                 time.sleep(0.01)
                 continue
-            if msg is not None:
+            # everything the host has sent, before the next step: one frame per step would fall
+            # behind a host sending 4 torque frames a period once the steps slow down (a busy
+            # host), and the host's writes would then block on a full line
+            handled = 0
+            while msg is not None:
                 self._handle(msg)
+                handled += 1
+                if handled >= MAX_FRAMES_PER_STEP:
+                    break  # the rest stays queued for the next turn
+                try:
+                    msg = self.bus.recv(timeout=0.0)
+                except can.CanError:
+                    break
             now = time.monotonic()
             if periods[0] <= 0:
                 elapsed = now - last_step
