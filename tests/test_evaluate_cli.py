@@ -101,3 +101,23 @@ def test_bad_flags_and_missing_file(tmp_path):
     assert missing.returncode == 2 and "nope.json: cannot read" in missing.stderr
     bad = run("-", "--measures", "speed", stdin=json.dumps(EQUATOR))
     assert bad.returncode == 2 and "--measures: unknown measure 'speed'" in bad.stderr
+
+
+@pytest.mark.timeout(90)
+def test_json_lines_stream_one_result_per_line_bad_lines_named(tmp_path):
+    planning = {**EQUATOR, "contacts": [{"position": c["position"], "normal": c["force"]} for c in EQUATOR["contacts"]]}
+    lines = [json.dumps(EQUATOR), "", "{not json", json.dumps({**EQUATOR, "mu": -1}), json.dumps(planning)]
+    path = tmp_path / "grasps.jsonl"
+    path.write_text("\n".join(lines) + "\n")
+    done = run(str(path))  # the .jsonl name selects JSON Lines
+    assert done.returncode == 1, done.stderr
+    out = [json.loads(line) for line in done.stdout.splitlines()]
+    assert len(out) == 4  # the blank line is skipped, every other line answered in order
+    assert out[0]["unit"]["q_lrw"] == pytest.approx(0.6, abs=5e-8)
+    assert out[1]["line"] == 3 and "not valid JSON" in out[1]["error"]
+    assert out[2]["line"] == 4 and "mu" in out[2]["error"]
+    assert out[3]["unit"]["q_lrw"] == pytest.approx(out[0]["unit"]["q_lrw"], abs=1e-12)
+    assert done.stderr.count("graspq evaluate: line") == 2
+    piped = run("-", "--jsonl", stdin=lines[0] + "\n" + lines[4] + "\n")
+    assert piped.returncode == 0, piped.stderr
+    assert [json.loads(x)["unit"]["force_closure"] for x in piped.stdout.splitlines()] == [True, True]
