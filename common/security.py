@@ -24,13 +24,18 @@ DEVICE_ROLES = ("world", "hand", "tactile", "tracker", "quality")
 #: tools that run as services of their own: each owns its keys and status, like a device role;
 #: ``replay`` also publishes the streams it carries in (the ROS 2 bridge, whose keys lie outside
 #: ``graspq/<rig>/``, has no role yet: docs/ros2.md)
-TOOL_ROLES = ("recorder", "replay")
+TOOL_ROLES = ("recorder", "replay", "ros2")
 ROLES = (*DEVICE_ROLES, *TOOL_ROLES, "operator", "viewer")
 #: what each tool publishes besides its own keys
 TOOL_STREAMS = {
     "recorder": (),
     "replay": ("hand/joints", "tactile/forces", "tracker/pose", "quality/metrics", "sim/truth"),
+    "ros2": ("hand/joints", "tactile/forces", "tracker/pose"),  # `graspq ros2 --in`
 }
+#: the ROS 2 side of `graspq ros2`, as rmw_zenoh names it: topics under /graspq/... and /tf of any
+#: domain, and the graph's liveliness tokens. Only the ros2 role (which ROS nodes on this router
+#: log in as) reads and writes them.
+ROS_KEYS = ("*/graspq/**", "*/tf/**", "@ros2_lv/**")
 PASSWORDS = "passwords"
 ROUTER_CONFIG = "router.json5"
 #: a password of 32 URL-safe characters (192 bits); never holds the dictionary's ``:``
@@ -65,6 +70,8 @@ def _owned(keys: Keys, role: str) -> list[str]:
     if role == "world":
         owned.append(keys.of("sim", "truth"))
     owned += [f"{keys.root}/{stream}" for stream in TOOL_STREAMS.get(role, ())]
+    if role == "ros2":
+        owned += ROS_KEYS
     return owned
 
 
@@ -90,8 +97,8 @@ def access_control(rig: str, roles: Iterable[str] = ROLES) -> dict[str, Any]:
     Subjects are matched by usrpwd username (the role name). Every role reads; each device role
     publishes, answers queries and holds a liveliness token only under its own keys
     (``graspq/<rig>/<role>/**``, ``@alive/<role>``; the world also ``sim/truth``); so do the tool
-    roles ``recorder`` and ``replay``, the latter also the streams it republishes (``TOOL_STREAMS``);
-    ``operator``
+    roles ``recorder``, ``replay`` and ``ros2``, the latter two also the streams they republish
+    (``TOOL_STREAMS``); ``ros2`` also reads and writes the ROS 2 keys (``ROS_KEYS``); ``operator``
     also commands the hand and the scene, changes the quality parameters, tares and boresights;
     ``viewer`` only reads. Zenoh allows a message when a rule's key expression includes the
     message's, so a wildcard query such as ``graspq/<rig>/**`` is refused to every role.
@@ -112,6 +119,10 @@ def access_control(rig: str, roles: Iterable[str] = ROLES) -> dict[str, Any]:
     ]
     subjects = [{"id": role, "usernames": [role]} for role in roles]
     policies = [{"id": "read", "rules": ["read_ingress", "read_egress", "read_queries"], "subjects": roles}]
+    if "ros2" in roles:
+        rules.append(_rule("ros_read_ingress", _READ_INGRESS, "ingress", list(ROS_KEYS)))
+        rules.append(_rule("ros_read_egress", _READ_EGRESS, "egress", list(ROS_KEYS)))
+        policies.append({"id": "ros2_read", "rules": ["ros_read_ingress", "ros_read_egress"], "subjects": ["ros2"]})
     for role in roles:
         if role in DEVICE_ROLES or role in TOOL_ROLES:
             rules.append(_rule(f"{role}_own", _OWN_INGRESS, "ingress", _owned(keys, role)))

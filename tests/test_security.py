@@ -346,3 +346,40 @@ def test_the_replay_role_publishes_the_streams_but_never_commands(secure: tuple[
         assert replies[0].ok.payload.to_bytes() == b"up"
         for entity in (sub, status):
             entity.undeclare()
+
+
+def test_the_ros2_role_bridges_ros_keys_and_its_streams_but_never_commands(
+    secure: tuple[str, security.Credentials],
+) -> None:
+    """``graspq ros2`` (and the ROS nodes that log in as its role): ROS topics and graph tokens,
+    the streams ``--in`` feeds to quality, never a command; other roles do not see the ROS side."""
+    endpoint, creds = secure
+    topic = f"7/graspq/{RIG}/hand/joints/sensor_msgs::msg::dds_::JointState_/RIHS01_ab"
+    with (
+        login(endpoint, creds.config("ros2")) as bridge,
+        login(endpoint, creds.config("ros2")) as node,
+        login(endpoint, creds.config("viewer")) as viewer,
+    ):
+        on_ros, on_rig, seen_by_viewer = Inbox(), Inbox(), Inbox()
+        subs = [
+            # as a ROS node declares them: under the topics the role owns (a "7/**" would be refused)
+            node.declare_subscriber("7/graspq/**", on_ros),
+            viewer.declare_subscriber(f"{KEYS.root}/**", on_rig),
+            viewer.declare_subscriber("7/graspq/**", seen_by_viewer),
+        ]
+        wait_for(lambda: bridge.put(topic, b"cdr") or on_ros.count(topic), timeout=10)
+        token = bridge.liveliness().declare_token(f"@ros2_lv/7/{bridge.info.zid()}/0/0/NN/%/%/graspq_bridge")
+        tokens = wait_for(lambda: [r.ok.key_expr for r in node.liveliness().get("@ros2_lv/**", timeout=2.0) if r.ok],
+                          timeout=10)  # fmt: skip
+        assert any("graspq_bridge" in str(k) for k in tokens)
+        bridge.put(KEYS.joints, b"from ros")  # what --in republishes
+        for key in (TARGET, KEYS.of("hand", "servo"), KEYS.of("quality", "params"), KEYS.status("hand")):
+            bridge.put(key, b"forged")
+        bridge.put(KEYS.forces, b"last")  # after everything above, on the same session
+        wait_for(lambda: on_rig.count(KEYS.forces) and on_rig.count(KEYS.joints), timeout=10)
+        assert [on_rig.count(k) for k in (TARGET, KEYS.of("hand", "servo"), KEYS.of("quality", "params"))] == [0, 0, 0]
+        assert on_rig.count(KEYS.status("hand")) == 0
+        assert seen_by_viewer.count(topic) == 0  # the ROS side is the ros2 role's alone
+        token.undeclare()
+        for sub in subs:
+            sub.undeclare()
