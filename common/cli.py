@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "up": ("services.world.up", "run a whole simulated rig and the paper's experiment"),
     "calibrate": ("services.calibrate.__main__", "bring-up checks: force sign, tare, sensor mounts, tracker"),
     "record": ("services.recorder.record", "record a rig's streams to an MCAP file (JSON, Foxglove-ready)"),
+    "mark": ("common.mark_cli", "publish an experiment marker (hold start/end, a note) for the recording"),
     "replay": ("services.recorder.replay", "republish an MCAP recording with its original timing"),
     "ros2": ("services.ros2.__main__", "bridge to ROS 2 over rmw_zenoh: topics out, ROS inputs in (--in)"),
 }

@@ -371,6 +371,42 @@ def _numbers_map(value: Any, name: str) -> None:
             number(item, f"{name}.{key}")
 
 
+#: the markers of ``experiment/events`` (docs/protocol.md)
+EVENTS = ("run_start", "run_end", "hold_start", "hold_end", "mark")
+
+
+@dataclass
+class Event(Message):
+    """``graspq/<rig>/experiment/events``: a marker that segments a recorded run into grasps."""
+
+    KIND: ClassVar[str] = "event"
+    event: str = "mark"
+    grasp: str | None = None
+    trial: int | None = None
+    note: str | None = None
+
+    def body(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"event": self.event}
+        for name in ("grasp", "trial", "note"):
+            if getattr(self, name) is not None:
+                out[name] = getattr(self, name)
+        return out
+
+    @classmethod
+    def from_map(cls, obj: Mapping[str, Any]) -> Event:
+        stamp, seq = header(obj)
+        event = required(obj, "event")
+        if event not in EVENTS:
+            raise MessageError(f"event: expected one of {', '.join(EVENTS)}, got {event!r}")
+        for name in ("grasp", "note"):
+            if obj.get(name) is not None and not isinstance(obj[name], str):
+                raise MessageError(f"{name}: expected text")
+        trial = obj.get("trial")
+        if trial is not None and (isinstance(trial, bool) or not isinstance(trial, int) or trial < 0):
+            raise MessageError("trial: expected an integer >= 0")
+        return cls(stamp, seq, event, obj.get("grasp"), trial, obj.get("note"))
+
+
 @dataclass
 class Metrics(Message):
     """``graspq/<rig>/quality/metrics``: see docs/protocol.md. The documented fields are checked

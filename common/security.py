@@ -81,8 +81,10 @@ def _readable_queries(keys: Keys) -> list[str]:
 
 
 def _commands(keys: Keys) -> tuple[list[str], list[str]]:
-    """(puts, queries) that command the rig: the hand, the scene, the quality parameters, tare, boresight."""
-    puts = [keys.of("hand", "target"), keys.of("hand", "servo"), keys.of("sim", "scene"), keys.of("quality", "params")]
+    """(puts, queries) that command the rig: the hand, the scene, the quality parameters, the experiment's
+    markers, tare, boresight."""
+    puts = [keys.of("hand", "target"), keys.of("hand", "servo"), keys.of("sim", "scene"), keys.of("quality", "params"),
+            keys.of("experiment", "events")]  # fmt: skip
     queries = [keys.of("tactile", "zero"), keys.of("tracker", "boresight"), keys.of("quality", "params")]
     return puts, queries
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -361,3 +363,32 @@ def test_keys_given_are_all_that_is_recorded_and_loop_replays_again(router: str,
     assert [m["seq"] for m in first] == [m["seq"] for m in second] == [m["seq"] for m in originals]
     assert second[0]["stamp"] > first[-1]["stamp"]  # each pass is stamped afresh, later
     assert all(m["fingers"] == o["fingers"] for m, o in zip(second, originals, strict=True))
+
+
+def test_graspq_mark_is_recorded_as_a_schema_valid_event(router: str, tmp_path: Path) -> None:
+    """An operator's markers reach the recording (one channel, JSON, its schema) as ``graspq mark`` sends them."""
+    out = tmp_path / "marked.mcap"
+    with start_recorder(router, out) as rec:
+        with client(router) as session:
+            probe(session)
+        for args in (["hold_start", "--grasp", "tripod", "--trial", "1"], ["mark", "--note", "the object slipped"]):
+            command = [sys.executable, "-m", "common.cli", "mark", *args, "--rig", RIG, "--connect", router]
+            done = subprocess.run(command, capture_output=True, text=True, timeout=60)
+            assert done.returncode == 0, done.stderr
+        with client(router) as session:
+            wait_for(lambda: int(query_map(session, f"graspq/{RIG}/recorder/status", 1.0)[0]["recording"]["messages"])
+                     >= 3, timeout=20)  # fmt: skip
+        rec.stop()
+    by_topic, _ = read(out)
+    items = by_topic[f"graspq/{RIG}/experiment/events"]
+    events = [json.loads(message.data) for _, _, message in items]
+    assert [(e["event"], e.get("grasp"), e.get("trial"), e.get("note")) for e in events] == [
+        ("hold_start", "tripod", 1, None),
+        ("mark", None, None, "the object slipped"),
+    ]
+    for schema, _, message in items:
+        assert schema.data == schemas.load("experiment/events")[1]
+        validator("experiment/events").validate(json.loads(message.data))
+    bad = subprocess.run([sys.executable, "-m", "common.cli", "mark", "lunch", "--connect", router],
+                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert bad.returncode == 2 and "invalid choice: 'lunch'" in bad.stderr

@@ -9,6 +9,7 @@ import shutil
 import stat
 import subprocess
 import threading
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -17,6 +18,7 @@ import zenoh
 
 from common import security
 from common.keys import Keys
+from common.messages import Event
 from common.session import SessionError, ZenohOptions, open_session
 from tests.helpers import ROOT, Proc, free_port, port_open, query_map, start_router, wait_for
 
@@ -383,3 +385,37 @@ def test_the_ros2_role_bridges_ros_keys_and_its_streams_but_never_commands(
         token.undeclare()
         for sub in subs:
             sub.undeclare()
+
+
+def test_the_operator_marks_each_hold_on_experiment_events(tmp_path: Path) -> None:
+    """``graspq up``'s operator brackets each hold with markers a viewer (and so a recorder) receives."""
+    from services.world.operator import Operator
+    from services.world.rig import Rig
+    from services.world.scenario import load as load_scenario
+
+    scenario = load_scenario(None)
+    events: list[Event] = []
+    with Rig(None, scenario, f"mark{os.getpid()}", free_port(), tmp_path / "logs") as rig:
+        rig.start()
+        assert rig.credentials is not None
+        keys = Keys(rig.rig)
+        with (
+            login(rig.endpoint, rig.credentials.config("viewer")) as viewer,
+            login(rig.endpoint, rig.credentials.config("operator")) as session,
+        ):
+            sub = viewer.declare_subscriber(keys.of("experiment", "events"), lambda s: events.append(
+                Event.decode(s.payload.to_bytes())))  # fmt: skip
+            wait_for(lambda: query_map(session, keys.status("quality"), timeout=1.0), timeout=30)
+            grasp = scenario.grasps[0]
+            records = Operator(session, keys, scenario, hold=0.3).run(lambda s: time.sleep(s) or False, grasps=[grasp])
+            wait_for(lambda: len(events) >= 4, timeout=10)
+            sub.undeclare()
+    assert records[0].complete
+    assert [(e.event, e.grasp, e.trial) for e in events] == [
+        ("run_start", None, None),
+        ("hold_start", grasp.name, 0),
+        ("hold_end", grasp.name, 0),
+        ("run_end", None, None),
+    ]
+    assert [e.seq for e in events] == [0, 1, 2, 3]
+    assert events[2].stamp - events[1].stamp >= 0.3  # the hold lies between its markers

@@ -308,8 +308,9 @@ def test_a_hook_that_raises_does_not_end_the_reader() -> None:
         raise RuntimeError("consumer bug")
 
     with OptoForceSimulator(4, speed=1000) as sim, driver_for(sim.url, on_state=boom, on_drop=boom) as driver:
+        sample_where(driver, lambda s: True)  # streaming: garbage now is a resync, not part of the first sync
         sim.inject_garbage(b"\x00\x01\x02")  # a drop, through the raising hook
-        sample_where(driver, lambda s: True)
+        wait_for(lambda: driver.counters["resync"] >= 1, timeout=5)
         sim.disconnect(0.2)  # a state change, through the raising hook
         time.sleep(0.3)
         assert driver.wait_connected(5)

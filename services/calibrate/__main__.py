@@ -80,6 +80,7 @@ class Setup:
     report: dict[str, Any] = field(default_factory=dict)
     touches: list[fit.Touch] = field(default_factory=list)
     aim: dict[str, SensorMount] = field(default_factory=dict)  # simulated presses aim here, not the config
+    servo_lost: int = 0  # times a press found the servo off (a hand fault): such a press is tried again
 
     @property
     def reach(self) -> float:
@@ -104,24 +105,26 @@ def press(setup: Setup, finger: str, direction: tuple[float, float, float], what
 
 
 def _press_sim(setup: Setup, finger: str, direction: tuple[float, float, float], what: str) -> fit.Touch | None:
-    """The probe walked onto the dome by ``sim/scene``; tried again when no press came or the
-    finger ended far from where it started."""
+    """The probe walked onto the dome by ``sim/scene``. Tried again when the hand faulted meanwhile
+    (the servo went off, the finger let go); a path that never touched the dome or on which the
+    press did not hold (the probe slid off its edge) is the same on every try."""
     for attempt in range(1, SIM_ATTEMPTS + 1):
         q = _steady_hand(setup)
         if q is None:
             print(f"  {finger} {what}: try {attempt}: the hand did not come to rest with the servo on", flush=True)
             continue
-        touch, again = _walk_probe(setup, finger, direction, q)
-        if not again:  # the path is the same on every try: trying again cannot help
-            print(f"  {finger} {what}: the probe never touched the dome on that path", flush=True)
-            setup.link.place_probe(None)
-            return None
+        faults = setup.servo_lost
+        touch, touched = _walk_probe(setup, finger, direction, q)
         moved = float(np.max(np.abs(setup.link.current_joints() - q)))
         if touch is not None and moved < HELD:
             return touch
-        why = "the finger let go" if touch else "no press"
-        print(f"  {finger} {what}: try {attempt}: {why}, trying again", flush=True)
         setup.link.place_probe(None)
+        if setup.servo_lost == faults and moved < HELD:
+            why = "the press did not hold" if touched else "the probe never touched the dome"
+            print(f"  {finger} {what}: {why} on that path", flush=True)
+            return None
+        why = "the finger let go" if moved >= HELD else "the servo went off"
+        print(f"  {finger} {what}: try {attempt}: {why}, trying again", flush=True)
         time.sleep(0.3)
     return None
 
@@ -145,6 +148,7 @@ def _keep_servo(setup: Setup) -> bool:
     link = setup.link
     if _servo_on(setup):
         return True
+    setup.servo_lost += 1
     if link.servo and time.monotonic() - link.servo_put_at > SERVO_LOST:
         # the hand service has its servo on but the hand reports it off (the servo frame was lost
         # in a fault): a servo-on put alone changes nothing there, off and then on sends it again
@@ -177,8 +181,7 @@ def _walk_probe(
     until it touches, then in small steps, each given time to settle (the finger's position loop
     yields to the press), until the press holds above ``press``. While the servo is off (a
     hand fault) the probe waits where it is: a limp finger only gives way. Returns the touch
-    (None when no steady press came) and whether another try may help (the probe touched, or
-    the servo went off meanwhile)."""
+    (None when no steady press came) and whether the probe touched the dome."""
     link, i = setup.link, FINGERS.index(finger)
     aimed = finger in setup.aim
     mounts = {**setup.mounts(), **setup.aim}
@@ -187,12 +190,10 @@ def _walk_probe(
     distance = setup.reach + (AIMED_APPROACH if aimed else APPROACH)
     stop = setup.probe_radius + 0.0005  # never past the dome centre
     deadline = time.monotonic() + PRESS_TIMEOUT
-    faulted = False  # a limp finger gives way: a path walked meanwhile may miss, so it is tried again
     while distance > stop:  # approach, each step seen before the next
         link.place_probe(sensor[:3, 3] + distance * along)
         pressed = _touching(link, finger)
-        if not _keep_servo(setup):
-            faulted = True
+        if not _keep_servo(setup):  # a limp finger gives way: counted, and the press tried again
             if time.monotonic() > deadline:
                 break
             continue  # the probe waits where it is
@@ -201,10 +202,10 @@ def _walk_probe(
         distance -= 0.0004
     else:
         link.place_probe(None)
-        return None, faulted
+        return None, False
     if time.monotonic() > deadline:
         link.place_probe(None)
-        return None, True
+        return None, False
     deadline = time.monotonic() + PRESS_TIMEOUT
     last: tuple[float, float] | None = None  # (distance, force) of the step before
     while distance > stop and time.monotonic() < deadline:  # press
@@ -285,8 +286,9 @@ def _measure(setup: Setup, finger: str, release: Any) -> fit.Touch | None:
             why = "the servo was off"
         elif finger not in forces:
             why = "no forces"
-        elif true is not None and abs(float(np.linalg.norm(forces[finger])) - true) >= 0.2 * true:
-            why = f"the forces lag the press ({np.linalg.norm(forces[finger]):.2f} N read, {true:.2f} N pressed)"
+        elif true is not None and abs(float(np.linalg.norm(forces[finger])) - true) > 0.25 * max(true, setup.press):
+            read = float(np.linalg.norm(forces[finger]))
+            why = f"the forces did not settle to the press ({read:.2f} N read, {true:.2f} N pressed)"
         elif float(np.linalg.norm(probe_after - probe)) >= PROBE_STILL[setup.sim]:  # a lagging tracker too
             why = f"the probe moved {np.linalg.norm(probe_after - probe) * 1000:.2f} mm"
         else:

@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from common.client import get
 from common.keys import Keys
-from common.messages import MessageError, Metrics, unpack_map
+from common.messages import Event, MessageError, Metrics, unpack_map
 from services.world.health import Monitor, Problem, judge
 from services.world.scenario import Grasp, Scenario
 
@@ -117,6 +117,16 @@ class Operator:
         self.collector = Collector(session, keys)
         self.monitor = monitor
         self.records: list[GraspRecord] = []
+        self._events = 0  # seq of experiment/events
+        self._trials: dict[str, int] = {}
+
+    def mark(self, event: str, grasp: Grasp | None = None, trial: int | None = None) -> None:
+        """An ``experiment/events`` marker (a recorder segments the run by them); sent once, so it
+        waits for room like a command."""
+        msg = Event(time.time(), self._events, event, grasp.name if grasp else None, trial)
+        self._events += 1
+        self.session.put(self.keys.of("experiment", "events"), msg.encode(),
+                         congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
 
     def _window(self, record: GraspRecord | None) -> None:
         log.debug("hold window %s", "opens" if record is not None else "closes")
@@ -183,6 +193,7 @@ class Operator:
     ) -> list[GraspRecord]:
         """Run the grasps; ``wait(seconds)`` returns True to abort (Ctrl-C, stop)."""
         todo = grasps if grasps is not None else self.scenario.grasps
+        self.mark("run_start")
         self.put_json(self.keys.of("hand", "servo"), "on")
         try:
             if self.open_hand(wait):
@@ -203,11 +214,15 @@ class Operator:
                 if self.wait_world(wait, self.scenario.settle):
                     return self.records
                 notify(i, grasp, "holding")
+                trial = self._trials.get(grasp.name, 0)
+                self._trials[grasp.name] = trial + 1
+                self.mark("hold_start", grasp, trial)
                 self._window(record)
                 try:
                     aborted = self.wait_world(wait, self.hold)
                 finally:
                     self._window(None)
+                    self.mark("hold_end", grasp, trial)
                 if aborted:
                     return self.records
                 record.complete = True
@@ -220,6 +235,7 @@ class Operator:
             self._window(None)
             self.put_json(self.keys.of("hand", "target"), {"pose": self.scenario.open_pose})
             self.put_json(self.keys.of("hand", "servo"), "off")
+            self.mark("run_end")
 
 
 def not_run(grasp: Grasp, mu: float, why: str) -> GraspRecord:
