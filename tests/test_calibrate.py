@@ -78,6 +78,23 @@ def test_mount_fit_recovers_the_true_mount_from_the_default(finger: str) -> None
     assert result.rms < 0.0005
 
 
+def test_a_press_that_disagrees_is_left_out_of_the_mount_fit() -> None:
+    """One press paired with the wrong posture (the finger still moved) must not move the mount."""
+    rng = np.random.default_rng(11)
+    touches = _touches("index", rng, 5) + _touches("index", rng, 4)
+    bad = touches[3]
+    moved_joints = HandModel.right().distal_frames(np.full(16, 0.1))[0] @ np.linalg.inv(bad.distal) @ bad.distal
+    touches[3] = fit.Touch("index", moved_joints, bad.probe, bad.force)
+    plain = fit.fit_mount(touches, default_mounts()["index"], PALM, REACH)
+    robust = fit.fit_mount_robust(touches, default_mounts()["index"], PALM, REACH, 0.001)
+    assert plain.rms > 0.001  # the bad press spoils the plain fit: the test can fail
+    assert robust.dropped == (3,) and robust.rms < 0.0005 and robust.touches == 8
+    moved, turned = fit.mount_difference(robust.mount, TRUE["index"])
+    assert moved < 0.0005 and turned < 2.0
+    clean = fit.fit_mount_robust(touches[:3] + touches[4:], default_mounts()["index"], PALM, REACH, 0.001)
+    assert clean.dropped == ()  # nothing is left out of presses that agree
+
+
 def test_palm_fit_and_its_input_checks() -> None:
     rng = np.random.default_rng(7)
     touches = [t for f in FINGERS for t in _touches(f, rng, 2)]

@@ -407,7 +407,7 @@ def step_mounts(setup: Setup) -> bool:
             ok = False
             continue
         before = fit.contact_errors(touches, mounts[finger], palm, setup.contact.dome_radius, setup.probe_radius)
-        result = fit.fit_mount(touches, mounts[finger], palm, setup.reach)
+        result = fit.fit_mount_robust(touches, mounts[finger], palm, setup.reach, MOUNT_RMS_TOL)
         moved, turned = fit.mount_difference(mounts[finger], result.mount)
         if setup.sim and (moved * 1000 > REFINE_MM or turned > REFINE_DEG):
             # presses aimed by a wrong mount land on one side of the real dome, and a centre fitted
@@ -416,7 +416,11 @@ def step_mounts(setup: Setup) -> bool:
                   " aimed: pressing again around the fitted dome", flush=True)  # fmt: skip
             setup.aim[finger] = result.mount
             touches += [t for d, n in zip(DIRECTIONS, names, strict=True) if (t := press(setup, finger, d, n))]
-            result = fit.fit_mount(touches, result.mount, palm, setup.reach)
+            result = fit.fit_mount_robust(touches, result.mount, palm, setup.reach, MOUNT_RMS_TOL)
+        for i in result.dropped:
+            print(f"  {finger}: left out press {i + 1} of {len(touches)}: it disagrees with the others (the finger"
+                  " or the probe still moved)", flush=True)  # fmt: skip
+        touches = [t for i, t in enumerate(touches) if i not in result.dropped]
         setup.touches += touches
         after = fit.contact_errors(touches, result.mount, palm, setup.contact.dome_radius, setup.probe_radius)
         moved, turned = fit.mount_difference(mounts[finger], result.mount)

@@ -83,6 +83,8 @@ class MountFit:
     mount: SensorMount
     rms: float  # m, residual of the probe centres
     touches: int
+    residuals: tuple[float, ...] = ()  # m, per touch
+    dropped: tuple[int, ...] = ()  # indices of the touches left out (fit_mount_robust)
 
 
 def fit_mount(
@@ -121,8 +123,33 @@ def fit_mount(
         (float(centre[0]), float(centre[1]), float(centre[2])), (float(rpy[0]), float(rpy[1]), float(rpy[2]))
     )
     predicted = centre + reach * _unit(np.array([t.force for t in touches])) @ rot.as_matrix().T
-    rms = float(np.sqrt(np.mean(np.sum((centres - predicted) ** 2, axis=1))))
-    return MountFit(mount, rms, len(touches))
+    residuals = np.linalg.norm(centres - predicted, axis=1)
+    rms = float(np.sqrt(np.mean(residuals**2)))
+    return MountFit(mount, rms, len(touches), tuple(float(r) for r in residuals))
+
+
+def fit_mount_robust(
+    touches: Sequence[Touch],
+    guess: SensorMount,
+    palm_in_tracker: np.ndarray,
+    reach: float,
+    tolerance: float,
+    max_dropped: int = 2,
+) -> MountFit:
+    """:func:`fit_mount`, leaving out the worst touch while the rms is over ``tolerance`` (at most
+    ``max_dropped``, and never below ``MIN_TOUCHES + 1``): one press taken while the finger still
+    moved must not move a mount fitted from the others. ``dropped`` names what was left out."""
+    kept = list(range(len(touches)))
+    result = fit_mount(touches, guess, palm_in_tracker, reach)
+    while result.rms > tolerance and len(touches) - len(kept) < max_dropped and len(kept) > MIN_TOUCHES + 1:
+        worst = kept[int(np.argmax(result.residuals))]
+        trial = [i for i in kept if i != worst]
+        again = fit_mount([touches[i] for i in trial], guess, palm_in_tracker, reach)
+        if again.rms >= result.rms:
+            break
+        kept, result = trial, again
+    dropped = tuple(i for i in range(len(touches)) if i not in kept)
+    return MountFit(result.mount, result.rms, result.touches, result.residuals, dropped)
 
 
 def probe_in_palm(touch: Touch, mount: SensorMount, reach: float) -> np.ndarray:
