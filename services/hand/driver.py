@@ -25,9 +25,10 @@ log = logging.getLogger(__name__)
 
 #: s a frame may take to go out before the send is a bus fault. Not shorter: pyserial (python-can's
 #: slcan) raises "Write timeout" after a complete write once its deadline has passed, so a host that
-#: preempts this process for longer than the timeout faults a healthy hand (at 0.05 s, beside two
-#: CPU hogs, about one fault every 5 s)
+#: preempts this process for longer than the timeout faults a healthy hand (docs/hand.md)
 SEND_TIMEOUT = 0.25
+#: ... and for the frames that make the hand safe, each tried even when one fails: short
+STOP_TIMEOUT = 0.05
 #: frames read past a watchdog expiry (already queued) before the missing set counts as a fault
 _GRACE_FRAMES = 64
 #: periods this driver still listens past a watchdog expiry before the missing set counts as a fault
@@ -246,7 +247,7 @@ class AllegroDriver(Closeable):
         d = self.device_id
         for msg in [*p.torque_frames(np.zeros(16), d), p.servo(False, d), p.set_period(0, 0, 0, 0, d)]:
             try:
-                bus.send(msg, timeout=SEND_TIMEOUT)
+                bus.send(msg, timeout=STOP_TIMEOUT)
             except Exception as exc:
                 self.counters["shutdown_send_failed"] += 1
                 log.debug("shutdown frame not sent: %s", _describe(exc))
@@ -356,10 +357,8 @@ class AllegroDriver(Closeable):
             self._palm, self._status = rec.palm_temperature, rec.status
             self._status_asked_at = self._polls.popleft() if self._polls else 0.0
             self._check_servo()
-        elif isinstance(rec, p.Status):
+        elif isinstance(rec, p.Status):  # unasked: it may predate a servo frame just sent, so not checked
             self._status = rec.status
-            self._status_asked_at = time.monotonic()
-            self._check_servo()
         return rec
 
     def _check_servo(self) -> None:
