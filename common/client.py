@@ -43,7 +43,8 @@ def get(session: zenoh.Session, selector: str, payload: Any = None, timeout: flo
         if reply.ok is not None:
             out.append(decode_reply(reply.ok.payload, reply.ok.encoding))
         else:
-            reason = reply.err.payload.to_string() if reply.err is not None else "error"
+            # an error's payload is whatever the replier sent (text, msgpack, bytes): never a crash here
+            reason = decode_reply(reply.err.payload, reply.err.encoding) if reply.err is not None else "error"
             raise QueryError(f"{selector}: {reason}")
     return out
 

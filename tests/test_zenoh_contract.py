@@ -139,3 +139,18 @@ def test_state_logs_each_change_of_state_and_its_detail_at_most_once_a_second(ca
     first = "state stale: joints stale (0.060 s old)"
     assert lines == [first, "state running", "state stale: pose stale (0.100 s old)"]
     assert svc.status()["detail"] == "pose stale (0.100 s old)"  # status always has the newest
+
+
+def test_an_error_reply_in_any_bytes_is_a_query_error_not_a_crash(router: str) -> None:
+    """A replier's error payload is not always text: the client names it instead of raising on it."""
+    from common.client import QueryError, get
+
+    key = "graspq/contract/tactile/zero"
+    with client(router) as server, client(router) as asker:
+        queryable = server.declare_queryable(key, lambda q: q.reply_err(b"\xff\x00not text"))
+        try:
+            wait_for(lambda: list(asker.get(key, timeout=1.0)), timeout=10)
+            with pytest.raises(QueryError, match="not text"):
+                get(asker, key, timeout=2.0)
+        finally:
+            queryable.undeclare()
