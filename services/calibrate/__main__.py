@@ -45,6 +45,7 @@ DIRECTIONS = [(0.0, 0.0, 1.0)] + [
 ]
 SETTLE = 0.4  # s a press is held before it is measured (the DAQ's 15 Hz filter, the friction relaxing)
 MEASURE = 0.25  # s of forces averaged per press
+TARE_ATTEMPTS = 3  # tare queries before the rig counts as not answering
 TARE_RESIDUAL = 0.05  # N: after a tare with no load, a finger reading more than this fails
 BORESIGHT_TOL = 1.0  # deg
 MOUNT_RMS_TOL = 0.001  # m: touches of one finger that disagree by more than this fail the fit
@@ -362,7 +363,15 @@ def step_tare(setup: Setup) -> bool:
         print("  take every load off the fingertips (3 s) ...", flush=True)
         time.sleep(3.0)
     _hold_open(setup)
-    reply = setup.link.query("tactile", "zero")
+    for attempt in range(1, TARE_ATTEMPTS + 1):
+        try:
+            reply = setup.link.query("tactile", "zero")
+            break
+        except RigError as exc:  # "no recent samples": a busy host stalls the tactile stream
+            if attempt == TARE_ATTEMPTS:
+                raise
+            print(f"  tare: try {attempt}: {exc}; trying again", flush=True)
+            time.sleep(1.0)
     noise = setup.link.force_noise(0.5)
     means = setup.link.mean_forces(0.5)
     ok = True
