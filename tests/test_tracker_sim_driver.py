@@ -14,7 +14,7 @@ import serial
 from scipy.spatial.transform import Rotation
 
 from services.tracker import protocol as proto
-from services.tracker.driver import Alignment, FastrakDriver, NoResponse, PortError, TrackerPose
+from services.tracker.driver import CYCLE, Alignment, FastrakDriver, NoResponse, PortError, TrackerPose
 from services.tracker.simulator import FastrakSimulator
 from tests.helpers import Proc
 
@@ -185,6 +185,22 @@ def test_silence_then_resume(sim: FastrakSimulator) -> None:
         poses_until(drv, lambda p: drv.counters["resumed"] >= 1, timeout=5.0)
         assert drv.counters["silences"] >= 1
         assert states[0] == "running" and "degraded" in states and states[-1] == "running"
+
+
+def test_records_read_together_are_back_dated_not_given_one_stamp(sim: FastrakSimulator) -> None:
+    """A busy host reads the port late and gets several records at once: each keeps a stamp of its
+    own (a consumer drops a repeated stamp as a duplicate), a cycle apart, the newest at read time."""
+    with FastrakDriver(sim.path) as drv:
+        fresh(drv)
+        time.sleep(0.2)  # about 24 records wait in the pty
+        before = time.time()
+        got = drv.read(0.05)
+        assert len(got) >= 5, len(got)
+        stamps = [p.stamp for p in got]
+        gaps = np.diff(stamps)
+        assert (gaps > 0).all(), stamps
+        assert gaps[1:] == pytest.approx(CYCLE, abs=1e-6)  # the first may be clamped to the last stamp
+        assert stamps[-1] >= before
 
 
 def test_power_cycle_is_reconfigured(sim: FastrakSimulator) -> None:

@@ -27,6 +27,9 @@ log = logging.getLogger(__name__)
 
 FORMATS = ("ascii", "binary")
 ORIENTATIONS = ("quaternion", "euler")
+#: s: the tracker's cycle (120 Hz, shared/hardware/fastrak.md). A record read behind newer ones of
+#: its station waited in the port; it is back-dated by a cycle per newer record
+CYCLE = 1.0 / 120.0
 
 
 class TrackerError(DeviceError):
@@ -116,7 +119,7 @@ class TrackerPose:
     """One receiver's pose: position in metres, orientation a unit quaternion [w, x, y, z] (w >= 0)."""
 
     station: int
-    stamp: float  # time.time() when the record was read
+    stamp: float  # time.time() when the record was read (back-dated when newer ones came with it)
     position: tuple[float, float, float]
     orientation: tuple[float, float, float, float]
     bit_error: str | None = None  # the header's BIT error character, None when clear
@@ -176,6 +179,7 @@ class FastrakDriver(Closeable):
         self._ser: serial.Serial | None = None
         self._io = threading.Lock()  # writes, open and close
         self._last_record = 0.0
+        self._last_stamp: dict[int, float] = {}  # per station
         self._retry = Backoff(retry_initial, retry_max)
         self._outage: str | None = None
         self._closed = False
@@ -378,9 +382,16 @@ class FastrakDriver(Closeable):
                         self.on_drop(reason, f"{len(data)}-byte chunk from {self.port}")
             elif grew:
                 self.counters["dropped_bytes"] += grew
-        stamp = time.time()
+        now = time.time()
+        newer = Counter(rec.station for rec in records if isinstance(rec, proto.DataRecord))
         for rec in records:
             if isinstance(rec, proto.DataRecord):
+                # Several records of a station in one read (a busy host read late) would share the
+                # read time, and consumers drop a repeated stamp: each is back-dated by a cycle per
+                # newer record, never to or before the station's previous stamp.
+                newer[rec.station] -= 1
+                stamp = max(now - newer[rec.station] * CYCLE, self._last_stamp.get(rec.station, 0.0) + 1e-6)
+                self._last_stamp[rec.station] = stamp
                 try:
                     pose = self._pose(rec, stamp)
                 except ValueError as exc:  # e.g. an orientation with no rotation
