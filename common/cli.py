@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("services.recorder.record", "record a rig's streams to an MCAP file (JSON, Foxglove-ready)"),
     "mark": ("common.mark_cli", "publish an experiment marker (hold start/end, a note) for the recording"),
     "replay": ("services.recorder.replay", "republish an MCAP recording with its original timing"),
+    "rescore": ("services.recorder.rescore", "re-score a recording offline with other mu, edges or rho"),
     "ros2": ("services.ros2.__main__", "bridge to ROS 2 over rmw_zenoh: topics out, ROS inputs in (--in)"),
 }
 

@@ -126,6 +126,11 @@ class QualityPipeline:
         self._next_time = 0.0
         self._metrics_pub: zenoh.Publisher | None = None
         self.band = Decimated(self._band_failed)  # the Monte Carlo block, on a thread of its own
+        #: the clock that stamps are checked against (a recording's receive time when re-scoring)
+        self.clock: Callable[[], float] = time.time
+        #: seq of the newest sample received on each stream: a set's ``inputs``, which lets
+        #: ``graspq rescore`` give each recorded set exactly the samples the live one had
+        self.inputs: dict[str, int] = {}
 
     # inputs: taken from their channels by the worker (``_drain``), so they only decode and store
     def subscribe(self, session: zenoh.Session) -> None:
@@ -146,23 +151,24 @@ class QualityPipeline:
         self._forces_sub = self.svc.declare(forces)
         self._worker_inputs = [*self._inputs, (forces.handler, self.on_forces)]
 
-    def _received(self, stream: str, sample: zenoh.Sample, cls: type[Any]) -> Any:
+    def _received(self, stream: str, payload: bytes, cls: type[Any]) -> Any:
         """The decoded message, or None when it is dropped: over ``max_sample`` bytes, malformed,
         or stamped outside the bounds of this machine's clock (never entering a buffer)."""
         counters = self.svc.counters
         counters.inc("received")
         counters.inc(f"received_{stream}")
-        size = len(sample.payload)
+        size = len(payload)
         if size > self.config.max_sample:
             counters.drop(f"oversized_{stream}", f"{size} bytes (limit {self.config.max_sample})", self.svc.log)
             return None
         try:
-            msg = cls.decode(sample.payload.to_bytes())
+            msg = cls.decode(payload)
         except MessageError as exc:
             counters.drop(f"malformed_{stream}", str(exc), self.svc.log)
             return None
         self._last_rx[stream] = time.monotonic()
-        now = time.time()
+        self.inputs[stream] = msg.seq
+        now = self.clock()
         bound = self.bounds.check(msg.stamp, now)
         if bound is not None:
             offset = msg.stamp - now
@@ -206,24 +212,37 @@ class QualityPipeline:
         self._accepted(stream)
 
     def on_joints(self, sample: zenoh.Sample) -> None:
-        msg = self._received("joints", sample, Joints)
+        self.joints_in(sample.payload.to_bytes())
+
+    def on_pose(self, sample: zenoh.Sample) -> None:
+        self.pose_in(sample.payload.to_bytes())
+
+    def on_hand_pose(self, sample: zenoh.Sample) -> None:
+        self.hand_pose_in(sample.payload.to_bytes())
+
+    def on_forces(self, sample: zenoh.Sample) -> None:
+        self.forces_in(sample.payload.to_bytes())
+
+    # the payloads themselves: a live sample's or a recorded one's (``graspq rescore``)
+    def joints_in(self, payload: bytes) -> None:
+        msg = self._received("joints", payload, Joints)
         if msg is not None:
             self._store("joints", self.joints, msg.stamp, msg.seq, np.asarray(msg.position))
 
-    def on_pose(self, sample: zenoh.Sample) -> None:
-        msg = self._received("pose", sample, Pose)
+    def pose_in(self, payload: bytes) -> None:
+        msg = self._received("pose", payload, Pose)
         if msg is not None:
             self._store("pose", self.pose, msg.stamp, msg.seq, np.asarray(msg.position + msg.orientation))
 
-    def on_hand_pose(self, sample: zenoh.Sample) -> None:
-        msg = self._received("hand_pose", sample, Pose)
+    def hand_pose_in(self, payload: bytes) -> None:
+        msg = self._received("hand_pose", payload, Pose)
         if msg is not None:
             value = np.asarray(msg.position + msg.orientation)
             self._store("hand_pose", self.hand_pose, msg.stamp, msg.seq, value)
 
-    def on_forces(self, sample: zenoh.Sample) -> None:
+    def forces_in(self, payload: bytes) -> None:
         """A force sample joins the waiting ones (worker thread only)."""
-        msg = self._received("forces", sample, Forces)
+        msg = self._received("forces", payload, Forces)
         if msg is None:
             return
         if self._recent and msg.stamp <= self._recent[-1].stamp:
@@ -460,8 +479,9 @@ class QualityPipeline:
             "refused": refusals(self.config.contact, sensed, states),
             "overload": forces.overload or {},
             "params": self._map_of(params),
-            "age": {**ages, "set": time.time() - forces.stamp},
+            "age": {**ages, "set": self.clock() - forces.stamp},
             "held": [name for name, age in ages.items() if age > self.config.max_age],
+            "inputs": dict(self.inputs),
             "compute_time": time.perf_counter() - started,
         }
         if block is not None:
@@ -500,7 +520,7 @@ class QualityPipeline:
                     result[case].update(q_lrw_lo=0.0, q_lrw_sum_lo=0.0)
         self.band.submit(grasp, model, self._seq, stamp)
         max_age = max(1.0, 5.0 / model.rate) if model.rate > 0 else 0.0
-        return self.band.latest(time.time(), max_age)
+        return self.band.latest(self.clock(), max_age)
 
     def _band_failed(self, exc: BaseException) -> None:
         self.svc.counters.drop("band_error", f"{type(exc).__name__}: {exc}"[:200], self.svc.log)

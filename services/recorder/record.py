@@ -38,6 +38,9 @@ log = logging.getLogger("graspq.recorder")
 ITEM_OVERHEAD = 200
 #: the largest sample recorded; the largest graspq message (metrics with 16 contacts) is a few KiB
 MAX_SAMPLE = 256 * 1024
+#: the longest jump in a key's seq counted as samples lost before the recorder; a longer one is a
+#: restarted publisher (its seq starts again)
+MAX_SEQ_GAP = 100_000
 
 
 @dataclass
@@ -50,6 +53,7 @@ class RecordConfig(ServiceConfig):
     chunk_size: int = 1024 * 1024
     flush: float = 1.0  # s between forced chunk ends
     progress: float = 1.0  # s between progress lines
+    attach: list[str] = field(default_factory=list)  # files stored in the recording, by their name
 
 
 class Buffer:
@@ -106,7 +110,11 @@ class McapSink:
         self._channels: dict[str, int] = {}
         self.messages = 0
         self.per_key: collections.Counter[str] = collections.Counter()
+        self._last_seq: dict[str, int] = {}
         self._lock = threading.Lock()
+        for path in config.attach:  # first, so that a recording cut short still has them
+            now = time.time_ns()
+            self.writer.add_attachment(now, now, Path(path).name, attachment_type(path), Path(path).read_bytes())
         self.writer.add_metadata(
             "graspq",
             {
@@ -141,7 +149,20 @@ class McapSink:
             self.counters.drop(exc.reason, f"{key}: {exc}", log)
             return
         publish = converted.publish_time if converted.publish_time is not None else log_time
-        self.writer.add_message(self.channel(key), log_time, converted.data, publish, converted.sequence)
+        self._count_gap(key, converted.sequence)
+        self.write_json(log_time, key, converted.data, publish, converted.sequence)
+
+    def _count_gap(self, key: str, seq: int) -> None:
+        """Samples a publisher sent that never reached the recorder (a router drops for a slow
+        subscriber under load): the jump in the key's seq, counted ``missing``."""
+        last = self._last_seq.get(key)
+        self._last_seq[key] = seq
+        if last is not None and 1 < seq - last <= MAX_SEQ_GAP:
+            self.counters.drop("missing", f"{key}: seq {last} then {seq}", log, seq - last - 1)
+
+    def write_json(self, log_time: int, key: str, data: bytes, publish_time: int, sequence: int) -> None:
+        """A message already in JSON (``graspq rescore`` copying a recording's)."""
+        self.writer.add_message(self.channel(key), log_time, data, publish_time, sequence)
         with self._lock:
             self.messages += 1
             self.per_key[key] += 1
@@ -198,6 +219,13 @@ class Recorder:
     @property
     def alive(self) -> bool:
         return self._thread.is_alive()
+
+
+def attachment_type(path: str) -> str:
+    suffix = Path(path).suffix.lower()
+    return {".yaml": "application/yaml", ".yml": "application/yaml", ".json": "application/json"}.get(
+        suffix, "application/octet-stream"
+    )
 
 
 def progress_line(path: str, seconds: float, messages: int, size: int, drops: int) -> str:
@@ -285,6 +313,9 @@ def build(args: argparse.Namespace) -> RecordConfig:
     ):
         if value is not None and not value > low:
             raise ValueError(f"{flag}: {value!r} must be more than {low:g} s")
+    for path in args.attach:
+        if not Path(path).is_file() or not os.access(path, os.R_OK):
+            raise ValueError(f"--attach: cannot read {path}")
     if args.buffer_mb <= 0 or args.chunk_kb <= 0:
         raise ValueError("--buffer-mb and --chunk-kb must be positive")
     return RecordConfig(
@@ -297,6 +328,7 @@ def build(args: argparse.Namespace) -> RecordConfig:
         chunk_size=int(args.chunk_kb * 1024),
         flush=args.flush,
         progress=args.progress,
+        attach=list(args.attach),
     )
 
 
@@ -316,6 +348,13 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("-o", "--output", help="the MCAP file (default graspq-<rig>-<UTC time>.mcap)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing file")
+    p.add_argument(
+        "--attach",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="store FILE in the recording (repeatable), e.g. the quality service's YAML that graspq rescore reads",
+    )
     p.add_argument("--duration", type=float, metavar="S", help="stop after S s (default: until Ctrl-C)")
     p.add_argument("--buffer-mb", type=float, default=64.0, help="memory for samples not yet written (default 64)")
     p.add_argument("--chunk-kb", type=float, default=1024.0, help="MCAP chunk size before compression (default 1024)")

@@ -100,8 +100,14 @@ def quality_settings(scenario: Scenario) -> dict[str, Any]:
 class Rig(Closeable):
     """The processes of one simulated rig; a context manager that always ends them."""
 
-    def __init__(self, scenario_path: str | None, scenario: Scenario, rig: str, port: int, logs: Path) -> None:
+    def __init__(
+        self, scenario_path: str | None, scenario: Scenario, rig: str, port: int, logs: Path, record: Path | None = None
+    ) -> None:
         self.scenario_path = scenario_path
+        #: where ``graspq record`` writes the whole run (None: not recorded)
+        self.record = record
+        #: the processes that must be alive (their liveliness tokens) before the experiment starts
+        self.services = (*SERVICES, "recorder") if record is not None else SERVICES
         self.scenario = scenario
         self.rig = rig
         self.port = pick_port(port)
@@ -145,6 +151,11 @@ class Rig(Closeable):
         """Router, world (devices on ptys), then the four services; returns the device paths."""
         secrets = ["--rig", self.rig, "--secrets", str(self.credentials.directory)]
         self._spawn("router", "-m", "common.router", "--listen", self.endpoint, *secrets)
+        settings = Path(self._tmp.name) / "quality.yaml"
+        settings.write_text(yaml.safe_dump(quality_settings(self.scenario)))
+        if self.record is not None:  # first, so that it has every stream from its first sample
+            recording = ["-o", str(self.record), "--overwrite", "--attach", str(settings)]
+            self._spawn("recorder", "-m", "services.recorder.record", *self._common("recorder"), *recording)
         ready = Path(self._tmp.name) / "devices.json"
         scenario_args = ["--scenario", self.scenario_path] if self.scenario_path else []
         self._spawn("world", "-m", "services.world", *self._common("world"), *scenario_args, "--ready-file", str(ready))
@@ -155,8 +166,6 @@ class Rig(Closeable):
                 raise TimeoutError(f"the world simulator did not start within {timeout} s (see {self.logs})")
             time.sleep(0.05)
         devices = json.loads(ready.read_text())
-        settings = Path(self._tmp.name) / "quality.yaml"
-        settings.write_text(yaml.safe_dump(quality_settings(self.scenario)))
         # The simulated hand shares two cores with six other processes, so its frames jitter far
         # more than a real hand's: a 150 ms watchdog still catches a dead bus at once.
         hand = ["--interface", "slcan", "--channel", devices["hand"], "--watchdog-periods", "50"]
@@ -190,7 +199,7 @@ class Rig(Closeable):
 
     def close(self, timeout: float = 10.0) -> None:
         """SIGTERM each process by PID, services before the world and the router; SIGKILL laggards."""
-        order = ["quality", "tracker", "tactile", "hand", "world", "router"]
+        order = ["quality", "tracker", "tactile", "hand", "world", "recorder", "router"]
         for name in order:
             proc = self.procs.get(name)
             if proc is None or proc.poll() is not None:

@@ -55,6 +55,11 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--out", help="results folder (default runs/<timestamp>)")
     p.add_argument("--log-level", default="WARNING")
     p.add_argument(
+        "--record",
+        action="store_true",
+        help="record every stream of the run to <out>/run.mcap (graspq rescore and replay read it)",
+    )
+    p.add_argument(
         "--inject", choices=INJECT, metavar="FAULT", help="put a fault into the first grasp's hold (tests; docs/rig.md)"
     )
     args = p.parse_args(argv)
@@ -100,10 +105,10 @@ def wait_alive(client: Client, rig: Rig, stop: threading.Event, timeout: float =
     while not stop.is_set():
         died(rig)
         up = set(client.alive(timeout=1.0))
-        if up >= set(SERVICES):
+        if up >= set(rig.services):
             return
         if deadline.expired():
-            raise TimeoutError(f"services not up within {timeout} s: missing {sorted(set(SERVICES) - up)}")
+            raise TimeoutError(f"services not up within {timeout} s: missing {sorted(set(rig.services) - up)}")
         stop.wait(0.2)
 
 
@@ -185,7 +190,8 @@ def main(argv: list[str] | None = None) -> int:
     # a log or a pipe gets the whole table, not one cut to 80 columns
     console = Console() if sys.stdout.isatty() else Console(width=200)
     scenario = args.scenario_obj
-    out = Path(args.out) if args.out else ROOT / "runs" / datetime.now().strftime("%Y%m%d-%H%M%S")
+    out = Path(args.out).resolve() if args.out else ROOT / "runs" / datetime.now().strftime("%Y%m%d-%H%M%S")
+    recording = out / "run.mcap" if args.record else None
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -199,8 +205,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     code = EXIT_OK
     try:
-        with Rig(args.scenario, scenario, args.rig, args.port, out / "logs") as rig:
+        with Rig(args.scenario, scenario, args.rig, args.port, out / "logs", recording) as rig:
+            out.mkdir(parents=True, exist_ok=True)
             rig.start()
+            if recording is not None:
+                console.print(f"recording every stream to {recording}", soft_wrap=True, highlight=False)
             console.print(f"router at {rig.endpoint}, rig {args.rig!r}; from another terminal:", soft_wrap=True)
             viewer = str(rig.credentials.config("viewer"))
             console.print(commands(args.rig, rig.endpoint, viewer), soft_wrap=True, highlight=False)
@@ -233,6 +242,9 @@ def main(argv: list[str] | None = None) -> int:
     except (RuntimeError, TimeoutError) as exc:
         console.print(f"graspq up: {exc}", style="red", markup=False, soft_wrap=True)
         return EXIT_STALLED
+    finally:  # the recorder finishes its file when the rig stops
+        if recording is not None and recording.is_file():
+            console.print(f"wrote {recording} (graspq rescore, replay and record's docs: docs/recording.md)")
 
 
 def experiment(
