@@ -24,11 +24,12 @@ DEVICE_ROLES = ("world", "hand", "tactile", "tracker", "quality")
 #: tools that run as services of their own: each owns its keys and status, like a device role;
 #: ``replay`` also publishes the streams it carries in (the ROS 2 bridge, whose keys lie outside
 #: ``graspq/<rig>/``, has no role yet: docs/ros2.md)
-TOOL_ROLES = ("recorder", "replay", "ros2")
+TOOL_ROLES = ("recorder", "replay", "ros2", "foxglove")
 ROLES = (*DEVICE_ROLES, *TOOL_ROLES, "operator", "viewer")
 #: what each tool publishes besides its own keys
 TOOL_STREAMS = {
     "recorder": (),
+    "foxglove": (),
     "replay": ("hand/joints", "tactile/forces", "tracker/pose", "quality/metrics", "sim/truth"),
     "ros2": ("hand/joints", "tactile/forces", "tracker/pose"),  # `graspq ros2 --in`
 }

@@ -56,17 +56,55 @@ def synthetic(path: Path, seconds: float = 1.0, metrics: dict[str, Any] | None =
         sink.finish({})
 
 
+def live_contacts(url: str, timeout: float = 150.0) -> list[str]:
+    """Subscribe to ``/contacts`` of a ``graspq foxglove`` server; the fingers drawn touching in
+    the first update that has any (empty when none came within ``timeout`` s)."""
+    from foxglove.messages import SceneUpdate
+    from google.protobuf.json_format import MessageToDict
+    from websockets.sync.client import connect
+
+    from tests.test_foxglove import decoder
+
+    scene = decoder(SceneUpdate)
+    deadline = time.monotonic() + timeout
+    with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=30) as ws:  # type: ignore[list-item]
+        channel = None
+        while channel is None and time.monotonic() < deadline:
+            message = ws.recv(timeout=30)
+            if isinstance(message, str) and json.loads(message).get("op") == "advertise":
+                channel = next((c["id"] for c in json.loads(message)["channels"] if c["topic"] == "/contacts"), None)
+        ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": channel}]}))
+        while time.monotonic() < deadline:
+            try:
+                message = ws.recv(timeout=5)
+            except TimeoutError:
+                continue
+            if isinstance(message, bytes) and message[0] == 1:
+                update = MessageToDict(scene.FromString(message[13:]), preserving_proto_field_name=True)
+                touching = [e["id"] for e in update.get("entities", []) if "spheres" in e]
+                if touching:
+                    return touching
+    return []
+
+
 def test_up_record_then_rescore_gives_the_recorded_metrics_again(tmp_path: Path) -> None:
     """The Done-when of issue 18: a short simulated run recorded by ``graspq up --record``, then
     re-scored; unchanged parameters give every recorded set's numbers again (to 1e-9), another mu
     gives other numbers from the same sets."""
     rig = f"rr{os.getpid()}"
     args = ["-m", "services.world.up", "--headless", "--grasps", "I", "--duration", "0.6", "--record"]
-    args += ["--rig", rig, "--port", str(free_port()), "--out", str(tmp_path)]
+    args += ["--rig", rig, "--port", str(free_port()), "--out", str(tmp_path), "--foxglove", str(free_port())]
     with Proc(*args) as up:
+        lines: list[str] = []
+        while not lines or not lines[-1].startswith("Foxglove: open a connection to"):
+            assert len(lines) < 50, lines
+            lines.append(up.readline(timeout=180))  # after the services are up (a stale core compiles first)
+        url = lines[-1].split()[-1]
+        touching = live_contacts(url)  # the same run, live in a Foxglove client
         code = up.popen.wait(200)
-        stdout = up.popen.stdout.read().decode() if up.popen.stdout else ""
+        stdout = "\n".join(lines) + (up.popen.stdout.read().decode() if up.popen.stdout else "")
     assert code in (0, 3), stdout + up.output()  # 3: a grasp invalid on a busy host; the recording is kept
+    assert touching, "Foxglove showed no contact"
     run = tmp_path / "run.mcap"
     assert f"wrote {run}" in stdout, stdout
     recorded, counts, reading = metrics_of(run)

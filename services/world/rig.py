@@ -101,13 +101,23 @@ class Rig(Closeable):
     """The processes of one simulated rig; a context manager that always ends them."""
 
     def __init__(
-        self, scenario_path: str | None, scenario: Scenario, rig: str, port: int, logs: Path, record: Path | None = None
+        self,
+        scenario_path: str | None,
+        scenario: Scenario,
+        rig: str,
+        port: int,
+        logs: Path,
+        record: Path | None = None,
+        foxglove: int | None = None,
     ) -> None:
         self.scenario_path = scenario_path
         #: where ``graspq record`` writes the whole run (None: not recorded)
         self.record = record
+        #: the port of ``graspq foxglove`` (a free one when that is taken; None: no viewer)
+        self.foxglove = pick_port(foxglove) if foxglove is not None else None
+        tools = (("recorder",) if record is not None else ()) + (("foxglove",) if foxglove is not None else ())
         #: the processes that must be alive (their liveliness tokens) before the experiment starts
-        self.services = (*SERVICES, "recorder") if record is not None else SERVICES
+        self.services = (*SERVICES, *tools)
         self.scenario = scenario
         self.rig = rig
         self.port = pick_port(port)
@@ -173,6 +183,9 @@ class Rig(Closeable):
         self._spawn("tactile", "-m", "services.tactile", *self._common("tactile"), "--port", devices["tactile"])
         self._spawn("tracker", "-m", "services.tracker", *self._common("tracker"), "--port", devices["tracker"])
         self._spawn("quality", "-m", "services.quality", *self._common("quality"), "--config", str(settings))
+        if self.foxglove is not None:
+            viewer = ["--port", str(self.foxglove), "--quality-config", str(settings)]
+            self._spawn("foxglove", "-m", "services.foxglove", *self._common("foxglove"), *viewer)
         return dict(devices)
 
     def _check_alive(self) -> None:
@@ -199,7 +212,7 @@ class Rig(Closeable):
 
     def close(self, timeout: float = 10.0) -> None:
         """SIGTERM each process by PID, services before the world and the router; SIGKILL laggards."""
-        order = ["quality", "tracker", "tactile", "hand", "world", "recorder", "router"]
+        order = ["foxglove", "quality", "tracker", "tactile", "hand", "world", "recorder", "router"]
         for name in order:
             proc = self.procs.get(name)
             if proc is None or proc.poll() is not None:

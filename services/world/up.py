@@ -60,6 +60,14 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         help="record every stream of the run to <out>/run.mcap (graspq rescore and replay read it)",
     )
     p.add_argument(
+        "--foxglove",
+        nargs="?",
+        const=8765,
+        type=int,
+        metavar="PORT",
+        help="serve the rig live to Foxglove on ws://127.0.0.1:PORT (default 8765; docs/foxglove.md)",
+    )
+    p.add_argument(
         "--inject", choices=INJECT, metavar="FAULT", help="put a fault into the first grasp's hold (tests; docs/rig.md)"
     )
     args = p.parse_args(argv)
@@ -69,6 +77,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
             raise ValueError(f"--duration: expected seconds > 0, got {args.duration}")
         if not 0 < args.port < 65536:
             raise ValueError(f"--port: {args.port} is not a TCP port")
+        if args.foxglove is not None and not 0 < args.foxglove < 65536:
+            raise ValueError(f"--foxglove: {args.foxglove} is not a TCP port")
         args.scenario_obj = load_scenario(args.scenario)
         if args.grasps:
             names = [n.strip() for n in args.grasps.split(",") if n.strip()]
@@ -205,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     code = EXIT_OK
     try:
-        with Rig(args.scenario, scenario, args.rig, args.port, out / "logs", recording) as rig:
+        with Rig(args.scenario, scenario, args.rig, args.port, out / "logs", recording, args.foxglove) as rig:
             out.mkdir(parents=True, exist_ok=True)
             rig.start()
             if recording is not None:
@@ -218,6 +228,9 @@ def main(argv: list[str] | None = None) -> int:
                 if stop.is_set():
                     console.print("[yellow]interrupted: every process was stopped[/]")
                     return EXIT_INTERRUPTED
+                if rig.foxglove is not None:  # its server listens once it is alive
+                    url = f"ws://127.0.0.1:{rig.foxglove}"
+                    console.print(f"Foxglove: open a connection to {url}", soft_wrap=True, highlight=False)
                 monitor = Monitor(client._session, client.keys, SERVICES, rig.exited)
                 operator = Operator(client._session, client.keys, scenario, args.duration, monitor)
                 try:

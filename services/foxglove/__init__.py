@@ -1,0 +1,1 @@
+"""``graspq foxglove``: a rig's frames, contacts and metrics, live in Foxglove."""
