@@ -120,7 +120,9 @@ class Service(Closeable):
         self.stop.set()
         declared, self._declared = self._declared, []
         for entity in reversed(declared):
-            with contextlib.suppress(zenoh.ZError):
+            # RuntimeError ("Already borrowed"): a callback still running on a Zenoh thread is
+            # using this publisher; closing the session below undeclares it all the same
+            with contextlib.suppress(zenoh.ZError, RuntimeError):
                 entity.undeclare()
         session, self._session = self._session, None
         if session is not None:

@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import os
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
+import zenoh
 
 from common.service import Counters
+from common.session import ZenohOptions, open_session
 from services.recorder.mcapio import Reading
 from services.recorder.record import McapSink, RecordConfig
 from services.recorder.rescore import CONFIG_ATTACHMENT, attachments_at_start
@@ -56,11 +60,12 @@ def synthetic(path: Path, seconds: float = 1.0, metrics: dict[str, Any] | None =
         sink.finish({})
 
 
-def live_contacts(url: str, timeout: float = 150.0) -> list[str]:
-    """Subscribe to ``/contacts`` of a ``graspq foxglove`` server; the fingers drawn touching in
-    the first update that has any (empty when none came within ``timeout`` s)."""
+def live_contacts(url: str, timeout: float = 150.0) -> list[list[str]]:
+    """Subscribe to ``/contacts`` of a ``graspq foxglove`` server: the fingers drawn touching in
+    each update, until one has any, the server closes or ``timeout`` s pass."""
     from foxglove.messages import SceneUpdate
     from google.protobuf.json_format import MessageToDict
+    from websockets.exceptions import ConnectionClosed
     from websockets.sync.client import connect
 
     from tests.test_foxglove import decoder
@@ -74,17 +79,40 @@ def live_contacts(url: str, timeout: float = 150.0) -> list[str]:
             if isinstance(message, str) and json.loads(message).get("op") == "advertise":
                 channel = next((c["id"] for c in json.loads(message)["channels"] if c["topic"] == "/contacts"), None)
         ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": channel}]}))
-        while time.monotonic() < deadline:
+        updates: list[list[str]] = []
+        while time.monotonic() < deadline and not any(updates):
             try:
                 message = ws.recv(timeout=5)
             except TimeoutError:
                 continue
+            except ConnectionClosed:  # the run ended
+                break
             if isinstance(message, bytes) and message[0] == 1:
                 update = MessageToDict(scene.FromString(message[13:]), preserving_proto_field_name=True)
-                touching = [e["id"] for e in update.get("entities", []) if "spheres" in e]
-                if touching:
-                    return touching
-    return []
+                assert len(update["entities"]) == 4, update  # one per finger, touching or not
+                updates.append([e["id"] for e in update["entities"] if "spheres" in e])
+    return updates
+
+
+@contextlib.contextmanager
+def ros_metrics(line: str) -> Iterator[list[Any]]:
+    """GraspQuality messages on the ROS 2 keys of the router and login that ``graspq up --ros2``
+    prints, decoded by an independent CDR reader, while the block runs."""
+    from services.ros2 import codec
+    from tests.test_ros2_format import independent
+
+    words = line.split()
+    endpoint = words[words.index("router") + 1]
+    login = line.rsplit("(login: ", 1)[1].rstrip(")")
+    got: list[Any] = []
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        got.append(independent(codec.GRASP_QUALITY, sample.payload.to_bytes()))
+
+    with open_session(ZenohOptions(connect=[endpoint], config_file=login)) as session:
+        sub = session.declare_subscriber("0/graspq/*/quality/metrics/**", on_sample)
+        yield got
+        sub.undeclare()
 
 
 def test_up_record_then_rescore_gives_the_recorded_metrics_again(tmp_path: Path) -> None:
@@ -94,17 +122,23 @@ def test_up_record_then_rescore_gives_the_recorded_metrics_again(tmp_path: Path)
     rig = f"rr{os.getpid()}"
     args = ["-m", "services.world.up", "--headless", "--grasps", "I", "--duration", "0.6", "--record"]
     args += ["--rig", rig, "--port", str(free_port()), "--out", str(tmp_path), "--foxglove", str(free_port())]
+    args += ["--ros2"]
     with Proc(*args) as up:
         lines: list[str] = []
         while not lines or not lines[-1].startswith("Foxglove: open a connection to"):
             assert len(lines) < 50, lines
             lines.append(up.readline(timeout=180))  # after the services are up (a stale core compiles first)
         url = lines[-1].split()[-1]
-        touching = live_contacts(url)  # the same run, live in a Foxglove client
+        ros = next(line for line in lines if line.startswith("ROS 2:"))
+        with ros_metrics(ros) as quality:  # the same run, as a ROS 2 node would see it
+            touching = live_contacts(url)  # and live in a Foxglove client
         code = up.popen.wait(200)
         stdout = "\n".join(lines) + (up.popen.stdout.read().decode() if up.popen.stdout else "")
     assert code in (0, 3), stdout + up.output()  # 3: a grasp invalid on a busy host; the recording is kept
-    assert touching, "Foxglove showed no contact"
+    # the viewers saw the run's metrics; a valid grasp was in force closure with fingers touching
+    assert touching and quality, (len(touching), len(quality))
+    if code == 0:
+        assert any(touching) and any(q.force_closure for q in quality)
     run = tmp_path / "run.mcap"
     assert f"wrote {run}" in stdout, stdout
     recorded, counts, reading = metrics_of(run)

@@ -19,7 +19,7 @@ import zenoh.ext
 from common.messages import Forces, Joints, Pose, pack
 from common.session import ZenohOptions
 from services.ros2 import codec
-from services.ros2.bridge import Frames, InMap, Ros2Config, main
+from services.ros2.bridge import Frames, HandGeometry, InMap, Ros2Config, main
 from services.ros2.format import Attachment, Qos, gid
 from tests.helpers import Proc, client, query_map, wait_for
 from tests.test_ros2_format import independent, metrics
@@ -151,6 +151,38 @@ def test_out_keys_tokens_attachments_and_payloads(router: str) -> None:
 
         replies = query_map(session, "graspq/lab-2/ros2/status")
         assert replies[0]["counters"]["dropped"].get("bad_forces") == 1
+
+
+def test_sensor_frames_on_tf_follow_the_kinematics(router: str) -> None:
+    """tracker -> palm -> <finger>_sensor on /tf from each joints sample, so that RViz draws each
+    WrenchStamped where its sensor is; and the CLI reads them from the quality config."""
+    from common.geometry import pose_matrix
+    from common.kinematics import HandModel, adapter_mounts
+    from services.ros2.__main__ import build_config, build_parser
+
+    palm = pose_matrix([0.35, -0.1, 0.2], [0.9238795, 0.0, 0.0, 0.3826834])
+    geometry = HandGeometry(HandModel.right(), adapter_mounts(0.010), palm)
+    config = Ros2Config(rig="tfs", geometry=geometry).validate()
+    q = [0.05 * i for i in range(16)]
+    with client(router) as session, bridge(config, router):
+        got = Collector(session, "0/tf/**")
+        for _ in range(200):
+            put(session, "graspq/tfs/hand/joints", Joints(time.time(), 0, q))
+            if got.samples:
+                break
+            time.sleep(0.05)
+        wait_for(lambda: got.samples, 10)
+    frames = {t.child_frame_id: t for t in independent(codec.TF_MESSAGE, got.samples[0][1]).transforms}
+    assert set(frames) == {"palm", "index_sensor", "middle_sensor", "ring_sensor", "thumb_sensor"}
+    assert frames["palm"].header.frame_id == "fastrak" and frames["index_sensor"].header.frame_id == "palm"
+    expected = geometry.hand.sensor_frames(np.asarray(q), geometry.mounts)[:, :3, 3]
+    for i, finger in enumerate(("index", "middle", "ring", "thumb")):
+        v = frames[f"{finger}_sensor"].transform.translation
+        assert [v.x, v.y, v.z] == pytest.approx(expected[i], abs=1e-12)
+    r = frames["palm"].transform.rotation
+    assert [r.w, r.x, r.y, r.z] == pytest.approx([0.9238795, 0.0, 0.0, 0.3826834], abs=1e-6)
+    assert build_config(build_parser().parse_args([])).geometry is not None  # config/quality.yaml by default
+    assert build_config(build_parser().parse_args(["--no-sensor-tf"])).geometry is None
 
 
 def in_config(rig: str, src: str) -> InMap:

@@ -5,14 +5,19 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from pathlib import Path
 from typing import Any
 
+from common.geometry import transform_of
+from common.kinematics import HandModel, mounts_from_config
 from common.messages import FINGERS
 from common.service import add_common_args, common_config, parse_or_exit, run
 from common.settings import load_yaml, whole_number
-from services.ros2.bridge import TIMESTAMPING, Frames, InMap, Ros2Config
+from services.ros2.bridge import TIMESTAMPING, Frames, HandGeometry, InMap, Ros2Config
 from services.ros2.bridge import main as run_bridge
 from services.ros2.format import DURABILITY, HISTORY, RELIABILITY, FormatError, Qos
+
+DEFAULT_QUALITY = Path(__file__).resolve().parents[2] / "config" / "quality.yaml"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,6 +36,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-out", action="store_true", help="do not mirror graspq's keys to ROS (only --in)")
     parser.add_argument("--no-pose-tf", action="store_true", help="do not send tracker -> object on /tf")
     parser.add_argument("--config", metavar="FILE", help="YAML: joint_names, frames (GRASPQ_ROS2_CONFIG)")
+    parser.add_argument(
+        "--quality-config",
+        metavar="FILE",
+        help="the quality service's YAML, whose contact section (hand, mounts, palm_in_tracker) places the sensor "
+        "frames on /tf (default config/quality.yaml)",
+    )
+    parser.add_argument("--no-sensor-tf", action="store_true", help="do not send tracker -> palm -> sensors on /tf")
     add_common_args(parser)
     return parser
 
@@ -67,6 +79,22 @@ def frames_from(data: dict[str, Any], where: str) -> Frames:
         tracker=_text(section.get("tracker", defaults.tracker), f"{where}.frames.tracker"),
         object=_text(section.get("object", defaults.object), f"{where}.frames.object"),
         contact_prefix=_text(section.get("contact_prefix", defaults.contact_prefix), f"{where}.frames.contact_prefix"),
+        palm=_text(section.get("palm", defaults.palm), f"{where}.frames.palm"),
+    )
+
+
+def geometry_from(path: str) -> HandGeometry:
+    """The quality config's ``contact`` section: the hand, its sensor mounts, palm_in_tracker."""
+    contact = load_yaml(path, "--quality-config").get("contact") or {}
+    if not isinstance(contact, dict):
+        raise ValueError("--quality-config: contact: expected a mapping")
+    side = contact.get("hand", "right")
+    if side not in ("right", "left"):
+        raise ValueError(f"--quality-config: contact.hand: expected right or left, got {side!r}")
+    return HandGeometry(
+        HandModel.for_side(side),
+        mounts_from_config(contact.get("mounts") or {}),
+        transform_of(contact.get("palm_in_tracker", {}), "contact.palm_in_tracker"),
     )
 
 
@@ -142,6 +170,7 @@ def build_config(args: argparse.Namespace) -> Ros2Config:
         qos=qos,
         out=not args.no_out,
         pose_tf=not args.no_pose_tf,
+        geometry=None if args.no_sensor_tf else geometry_from(args.quality_config or str(DEFAULT_QUALITY)),
         **extra,
     )
     return config.validate()

@@ -13,10 +13,12 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import zenoh
 import zenoh.ext
 from rosbags.serde import SerdeError
 
+from common.kinematics import HandModel, SensorMount
 from common.messages import FINGERS, Forces, Joints, MessageError, Metrics, Pose
 from common.service import Service, ServiceConfig
 from services.ros2 import codec
@@ -48,6 +50,16 @@ MAX_PENDING = 64
 
 
 @dataclass(frozen=True)
+class HandGeometry:
+    """What places the sensors: the hand, its sensor mounts and the palm in the tracker frame (the
+    quality config's ``contact`` section)."""
+
+    hand: HandModel
+    mounts: Mapping[str, SensorMount]
+    palm_in_tracker: np.ndarray
+
+
+@dataclass(frozen=True)
 class Frames:
     """Frame ids the bridge writes; a lab sets them to its URDF's names."""
 
@@ -55,6 +67,7 @@ class Frames:
     tracker: str = "fastrak"
     object: str = "object"
     contact_prefix: str = "contact_"
+    palm: str = "palm"
 
 
 @dataclass(frozen=True)
@@ -86,6 +99,10 @@ class Ros2Config(ServiceConfig):
     joint_names: tuple[str, ...] = codec.ALLEGRO_JOINTS
     frames: Frames = field(default_factory=Frames)
     pose_tf: bool = True  # also send tracker -> object on /tf, so RViz places the contact frames
+    #: the hand model, sensor mounts and palm-to-tracker transform for tracker -> palm -> sensor
+    #: frames on /tf (None: not sent)
+    geometry: HandGeometry | None = None
+    sensor_tf_rate: float = 50.0  # Hz: most sensor-frame updates a second (joints come at ~333 Hz)
 
     def validate(self) -> Ros2Config:
         if not 0 <= self.domain <= 232:  # the DDS domain range ROS documents
@@ -228,6 +245,7 @@ class Outbound:
         self.pose = node.publisher(join(ns, "tracker", "pose"), codec.POSE_STAMPED)
         self.metrics = node.publisher(join(ns, "quality", "metrics"), codec.GRASP_QUALITY)
         self.tf = node.publisher("/tf", codec.TF_MESSAGE)
+        self._last_sensor_tf = -1e9
         keys = service.keys
         service.subscribe(keys.joints, self._on_joints, name="joints", max_bytes=8 * 1024)
         service.subscribe(keys.forces, self._on_forces, name="forces", max_bytes=8 * 1024)
@@ -250,6 +268,21 @@ class Outbound:
             self.service.counters.inc("received")
             self.joints.put(codec.joint_state(msg, self.config.joint_names))
             self.service.counters.inc("published")
+            self._sensor_frames(msg)
+
+    def _sensor_frames(self, msg: Joints) -> None:
+        """tracker -> palm -> each fingertip sensor on /tf, so that RViz draws each finger's
+        WrenchStamped (frame ``<finger>_sensor``) where the sensor is; at most sensor_tf_rate."""
+        geometry = self.config.geometry
+        now = time.monotonic()
+        if geometry is None or now - self._last_sensor_tf < 1.0 / self.config.sensor_tf_rate:
+            return
+        self._last_sensor_tf = now
+        sensors = geometry.hand.sensor_frames(np.asarray(msg.position, dtype=np.float64), geometry.mounts)
+        frames = [codec.frame_of(msg.stamp, self.frames.tracker, self.frames.palm, geometry.palm_in_tracker)]
+        palm = self.frames.palm
+        frames += [codec.frame_of(msg.stamp, palm, self.frames.sensors[f], sensors[i]) for i, f in enumerate(FINGERS)]
+        self.tf.put(codec.tf_message(frames))
 
     def _on_forces(self, sample: zenoh.Sample) -> None:
         msg = self._decode(Forces, sample, "forces")

@@ -135,6 +135,15 @@ class Frame:
     rotation: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0)
 
 
+def frame_of(stamp: float, parent: str, child: str, matrix: np.ndarray) -> Frame:
+    """A Frame from a 4x4 transform (child in parent)."""
+    from scipy.spatial.transform import Rotation
+
+    w, x, y, z = Rotation.from_matrix(matrix[:3, :3]).as_quat(scalar_first=True)
+    t = [float(v) for v in matrix[:3, 3]]
+    return Frame(stamp, parent, child, tuple(t), (float(w), float(x), float(y), float(z)))
+
+
 def tf_message(frames: Sequence[Frame]) -> bytes:
     transforms = [
         _TransformStamped(

@@ -109,13 +109,17 @@ class Rig(Closeable):
         logs: Path,
         record: Path | None = None,
         foxglove: int | None = None,
+        ros2: bool = False,
     ) -> None:
         self.scenario_path = scenario_path
         #: where ``graspq record`` writes the whole run (None: not recorded)
         self.record = record
         #: the port of ``graspq foxglove`` (a free one when that is taken; None: no viewer)
         self.foxglove = pick_port(foxglove) if foxglove is not None else None
-        tools = (("recorder",) if record is not None else ()) + (("foxglove",) if foxglove is not None else ())
+        #: run ``graspq ros2`` (the rig's streams as ROS 2 topics over rmw_zenoh) with the rig
+        self.ros2 = ros2
+        wanted = {"recorder": record is not None, "foxglove": foxglove is not None, "ros2": ros2}
+        tools = tuple(name for name, on in wanted.items() if on)
         #: the processes that must be alive (their liveliness tokens) before the experiment starts
         self.services = (*SERVICES, *tools)
         self.scenario = scenario
@@ -186,6 +190,8 @@ class Rig(Closeable):
         if self.foxglove is not None:
             viewer = ["--port", str(self.foxglove), "--quality-config", str(settings)]
             self._spawn("foxglove", "-m", "services.foxglove", *self._common("foxglove"), *viewer)
+        if self.ros2:
+            self._spawn("ros2", "-m", "services.ros2", *self._common("ros2"), "--quality-config", str(settings))
         return dict(devices)
 
     def _check_alive(self) -> None:
@@ -212,7 +218,7 @@ class Rig(Closeable):
 
     def close(self, timeout: float = 10.0) -> None:
         """SIGTERM each process by PID, services before the world and the router; SIGKILL laggards."""
-        order = ["foxglove", "quality", "tracker", "tactile", "hand", "world", "recorder", "router"]
+        order = ["ros2", "foxglove", "quality", "tracker", "tactile", "hand", "world", "recorder", "router"]
         for name in order:
             proc = self.procs.get(name)
             if proc is None or proc.poll() is not None:

@@ -31,6 +31,7 @@ from common.client import Client
 from common.keys import check_rig
 from common.lifecycle import Deadline
 from common.watch import Snapshot, render
+from services.ros2.format import ros_token
 from services.world.health import Monitor, ServiceDied
 from services.world.operator import Operator, not_run, summarise
 from services.world.results import rich_table, write
@@ -66,6 +67,11 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         type=int,
         metavar="PORT",
         help="serve the rig live to Foxglove on ws://127.0.0.1:PORT (default 8765; docs/foxglove.md)",
+    )
+    p.add_argument(
+        "--ros2",
+        action="store_true",
+        help="bridge the rig to ROS 2 (graspq ros2: topics /graspq/<rig>/... over rmw_zenoh, domain 0; docs/ros2.md)",
     )
     p.add_argument(
         "--inject", choices=INJECT, metavar="FAULT", help="put a fault into the first grasp's hold (tests; docs/rig.md)"
@@ -215,7 +221,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     code = EXIT_OK
     try:
-        with Rig(args.scenario, scenario, args.rig, args.port, out / "logs", recording, args.foxglove) as rig:
+        tools = {"record": recording, "foxglove": args.foxglove, "ros2": args.ros2}
+        with Rig(args.scenario, scenario, args.rig, args.port, out / "logs", **tools) as rig:
             out.mkdir(parents=True, exist_ok=True)
             rig.start()
             if recording is not None:
@@ -228,6 +235,13 @@ def main(argv: list[str] | None = None) -> int:
                 if stop.is_set():
                     console.print("[yellow]interrupted: every process was stopped[/]")
                     return EXIT_INTERRUPTED
+                if rig.ros2:
+                    console.print(
+                        f"ROS 2: a node using rmw_zenoh (domain 0) on the router {rig.endpoint} sees "
+                        f"/graspq/{ros_token(args.rig)}/... and /tf (login: {rig.credentials.config('ros2')})",
+                        soft_wrap=True,
+                        highlight=False,
+                    )
                 if rig.foxglove is not None:  # its server listens once it is alive
                     url = f"ws://127.0.0.1:{rig.foxglove}"
                     console.print(f"Foxglove: open a connection to {url}", soft_wrap=True, highlight=False)
