@@ -82,6 +82,7 @@ class Setup:
     touches: list[fit.Touch] = field(default_factory=list)
     aim: dict[str, SensorMount] = field(default_factory=dict)  # simulated presses aim here, not the config
     servo_lost: int = 0  # times a press found the servo off (a hand fault): such a press is tried again
+    failed_tries: int = 0  # presses cut by the hand (servo off, finger let go, never at rest)
 
     @property
     def reach(self) -> float:
@@ -113,6 +114,7 @@ def _press_sim(setup: Setup, finger: str, direction: tuple[float, float, float],
         q = _steady_hand(setup)
         if q is None:
             print(f"  {finger} {what}: try {attempt}: the hand did not come to rest with the servo on", flush=True)
+            setup.failed_tries += 1
             continue
         faults = setup.servo_lost
         touch, touched = _walk_probe(setup, finger, direction, q)
@@ -126,6 +128,7 @@ def _press_sim(setup: Setup, finger: str, direction: tuple[float, float, float],
             return None
         why = "the finger let go" if moved >= HELD else "the servo went off"
         print(f"  {finger} {what}: try {attempt}: {why}, trying again", flush=True)
+        setup.failed_tries += 1
         time.sleep(0.3)
     return None
 
@@ -410,9 +413,17 @@ def step_mounts(setup: Setup) -> bool:
     fitted: dict[str, SensorMount] = {}
     names = ("straight on", "from +x", "from -x", "from +y", "from -y")
     for finger in setup.fingers:
+        cut = setup.failed_tries
         touches = [t for d, n in zip(DIRECTIONS, names, strict=True) if (t := press(setup, finger, d, n))]
         if len(touches) < fit.MIN_TOUCHES:
-            print(f"FAIL {finger}: {len(touches)} press(es) of 5: is the probe tracked and in reach?", flush=True)
+            cut = setup.failed_tries - cut
+            why = (
+                f"the hand cut {cut} tries (servo off, finger let go): a simulated hand on a busy host, "
+                "or the hand's bus (docs/hand.md); run it again"
+                if cut
+                else "is the probe tracked and in reach?"
+            )
+            print(f"FAIL {finger}: {len(touches)} press(es) of 5: {why}", flush=True)
             ok = False
             continue
         before = fit.contact_errors(touches, mounts[finger], palm, setup.contact.dome_radius, setup.probe_radius)
