@@ -23,6 +23,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "mark": ("common.mark_cli", "publish an experiment marker (hold start/end, a note) for the recording"),
     "replay": ("services.recorder.replay", "republish an MCAP recording with its original timing"),
     "rescore": ("services.recorder.rescore", "re-score a recording offline with other mu, edges or rho"),
+    "report": ("services.recorder.report", "a recording's grasps: Table I (Markdown, CSV) and plots"),
+    "foxglove": ("services.foxglove.__main__", "a live Foxglove WebSocket server: frames, contacts, metrics"),
     "ros2": ("services.ros2.__main__", "bridge to ROS 2 over rmw_zenoh: topics out, ROS inputs in (--in)"),
 }
 

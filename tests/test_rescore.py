@@ -132,7 +132,7 @@ def test_up_record_then_rescore_gives_the_recorded_metrics_again(tmp_path: Path)
         ros = next(line for line in lines if line.startswith("ROS 2:"))
         with ros_metrics(ros) as quality:  # the same run, as a ROS 2 node would see it
             touching = live_contacts(url)  # and live in a Foxglove client
-        code = up.popen.wait(200)
+            code = up.popen.wait(200)
         stdout = "\n".join(lines) + (up.popen.stdout.read().decode() if up.popen.stdout else "")
     assert code in (0, 3), stdout + up.output()  # 3: a grasp invalid on a busy host; the recording is kept
     # the viewers saw the run's metrics; a valid grasp was in force closure with fingers touching
@@ -141,6 +141,12 @@ def test_up_record_then_rescore_gives_the_recorded_metrics_again(tmp_path: Path)
         assert any(touching) and any(q.force_closure for q in quality)
     run = tmp_path / "run.mcap"
     assert f"wrote {run}" in stdout, stdout
+    # graspq report of the recording, written by up: the same grasp, judged the same way
+    report = tmp_path / "report"
+    assert (report / "quality.png").is_file() and (report / "table.md").is_file(), stdout
+    (live,) = json.loads((tmp_path / "results.json").read_text())
+    (offline,) = json.loads((report / "table.json").read_text())
+    assert offline["grasp"] == live["grasp"] == "I" and offline["valid"] == live["valid"], (offline, live)
     recorded, counts, reading = metrics_of(run)
     assert reading.complete, reading.error
     for name in ("hand/joints", "tactile/forces", "tracker/pose", "sim/truth", "experiment/events"):

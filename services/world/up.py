@@ -272,6 +272,18 @@ def main(argv: list[str] | None = None) -> int:
     finally:  # the recorder finishes its file when the rig stops
         if recording is not None and recording.is_file():
             console.print(f"wrote {recording} (graspq rescore, replay and record's docs: docs/recording.md)")
+            report_recording(recording, out / "report", console)
+
+
+def report_recording(recording: Path, folder: Path, console: Console) -> None:
+    """``graspq report`` of the run's recording into ``folder``: the same grasps from the file,
+    with the plots. It never changes the run's exit code: the table above is the run's verdict."""
+    from services.recorder.report import ReportError, report
+
+    try:
+        report(recording, folder, overwrite=True, log=lambda line: console.print(line, highlight=False))
+    except (ReportError, OSError) as exc:
+        console.print(f"graspq up: no report of {recording}: {exc}", style="red", markup=False, soft_wrap=True)
 
 
 def experiment(
