@@ -430,3 +430,37 @@ def test_transient_local_needs_timestamping() -> None:
 
     with pytest.raises(ValueError, match="timestamping"):
         build_config(build_parser().parse_args(["--durability", "transient_local"]))
+
+
+def test_up_ros2_serves_the_run_to_a_ros_node(tmp_path: Path) -> None:
+    """``graspq up --ros2``: a session logged in as the printed ROS 2 role on the printed router
+    receives the run's GraspQuality messages, as a ROS 2 node using rmw_zenoh would."""
+    import os
+
+    from common.session import open_session
+    from tests.helpers import free_port
+
+    rig = f"upros{os.getpid()}"
+    args = ["-m", "services.world.up", "--headless", "--grasps", "I", "--duration", "0.6", "--ros2"]
+    args += ["--rig", rig, "--port", str(free_port()), "--out", str(tmp_path)]
+    got: list[Any] = []
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        got.append(independent(codec.GRASP_QUALITY, sample.payload.to_bytes()))
+
+    with Proc(*args) as up:
+        lines: list[str] = []
+        while not lines or not lines[-1].startswith("ROS 2:"):
+            assert len(lines) < 50, lines
+            lines.append(up.readline(timeout=180))  # after the services are up (a stale core compiles first)
+        words = lines[-1].split()
+        endpoint, login = words[words.index("router") + 1], lines[-1].rsplit("(login: ", 1)[1].rstrip(")")
+        assert f"/graspq/{rig}/" in lines[-1]
+        with open_session(ZenohOptions(connect=[endpoint], config_file=login)) as session:
+            sub = session.declare_subscriber(f"0/graspq/{rig}/quality/metrics/**", on_sample)
+            code = up.popen.wait(200)
+            sub.undeclare()
+    assert code in (0, 3), up.output()  # 3: a grasp invalid on a busy host
+    assert got and all(q.header.frame_id == "object" for q in got), len(got)
+    if code == 0:
+        assert any(q.force_closure for q in got)

@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from rich.console import Console
 from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn
 
+from common.errors import GraspqError
 from common.keys import PREFIX, check_rig
 from common.messages import FINGERS, Event, Forces, MessageError, Metrics
 from services.recorder import plots
@@ -65,7 +66,7 @@ SET_COLUMNS = (
 EXIT_OK, EXIT_BAD, EXIT_INVALID = 0, 2, 3
 
 
-class ReportError(ValueError):
+class ReportError(GraspqError, ValueError):
     """Input the report cannot take; the text names the field (RECORDING, -o, --rig, --grasp)."""
 
 
