@@ -120,10 +120,13 @@ class Operator:
         self._events = 0  # seq of experiment/events
         self._trials: dict[str, int] = {}
 
-    def mark(self, event: str, grasp: Grasp | None = None, trial: int | None = None) -> None:
-        """An ``experiment/events`` marker (a recorder segments the run by them); sent once, so it
-        waits for room like a command."""
-        msg = Event(time.time(), self._events, event, grasp.name if grasp else None, trial)
+    def mark(
+        self, event: str, grasp: Grasp | None = None, trial: int | None = None, stamp: float | None = None
+    ) -> None:
+        """An ``experiment/events`` marker (a recorder segments the run by them), stamped ``stamp``
+        (default now); sent once, so it waits for room like a command."""
+        at = time.time() if stamp is None else stamp
+        msg = Event(at, self._events, event, grasp.name if grasp else None, trial)
         self._events += 1
         self.session.put(self.keys.of("experiment", "events"), msg.encode(),
                          congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
@@ -216,8 +219,11 @@ class Operator:
                 notify(i, grasp, "holding")
                 trial = self._trials.get(grasp.name, 0)
                 self._trials[grasp.name] = trial + 1
-                self.mark("hold_start", grasp, trial)
+                # stamped when the window opens: on a busy host the put can take a while, and the
+                # marked hold must be the window the run judged (graspq report reads it)
+                opened = time.time()
                 self._window(record)
+                self.mark("hold_start", grasp, trial, opened)
                 try:
                     aborted = self.wait_world(wait, self.hold)
                 finally:
