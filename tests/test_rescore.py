@@ -161,7 +161,8 @@ def test_up_record_then_rescore_gives_the_recorded_metrics_again(tmp_path: Path)
     assert set(changed) == set(rescored)
     assert all(m["params"]["mu"] == 0.2 for m in changed.values())
     closing = [s for s, m in rescored.items() if m["unit"]["force_closure"]]
-    assert closing or code == 3, "a valid grasp had no set in force closure"
+    # none in force closure: an invalid grasp, or one the simulated hand did not close (its truth says so)
+    assert closing or code == 3 or live["truth.force_closure"] == 0.0, live
     # a smaller friction cone resists less: never more, and less on the sets in force closure
     assert all(changed[s]["unit"]["q_lrw"] <= rescored[s]["unit"]["q_lrw"] + 1e-12 for s in changed)
     assert not closing or any(changed[s]["unit"]["q_lrw"] < rescored[s]["unit"]["q_lrw"] - 1e-6 for s in closing)
