@@ -20,6 +20,7 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
+from common import band
 from common.client import Client, QueryError
 from common.session import add_zenoh_args, zenoh_options
 from common.settings import rig_name
@@ -98,19 +99,25 @@ def render(snap: Snapshot) -> Group:
     title = f"grasp quality  seq {metrics.get('seq')}  stamp {_fmt(metrics.get('stamp'), 3)}"
     summary = Table(title=title + ("  [STALE]" if stale else ""), title_style="bold red" if stale else None)
     summary.add_column("case")
-    summary.add_column("Q_LRW (each |f| <= 1)", justify="right")
-    summary.add_column("Q'_LRW (sum |f| <= 1)", justify="right")
-    summary.add_column("force closure")
+    summary.add_column("Q_LRW (each |f| <= 1) [q05, mean+2sd]", justify="right")
+    summary.add_column("Q'_LRW (sum |f| <= 1) [q05, mean+2sd]", justify="right")
+    summary.add_column("guaranteed >=", justify="right")
+    summary.add_column("force closure, P(FC) (95 %)")
     value_style = "dim strike" if stale else None
     for case in ("unit", "measured"):
         result = metrics.get(case) or {}
         closure = result.get("force_closure")
+        cells = [
+            f"{_fmt(result.get(value))} {band.interval_text(band.interval(metrics, case, value))}".strip()
+            for value in ("q_lrw", "q_lrw_sum")
+        ]
         summary.add_row(
             "A unit" if case == "unit" else "B measured",
-            Text(_fmt(result.get("q_lrw")), style=value_style or ""),
-            Text(_fmt(result.get("q_lrw_sum")), style=value_style or ""),
-            Text(str(closure), style=value_style or ("green" if closure else "red")),
-        )
+            *(Text(c, style=value_style or "") for c in cells),
+            Text(_fmt(band.lower_bound(metrics, case)), style=value_style or ""),
+            Text(f"{closure} {band.closure_text(band.closure(metrics, case))}".strip(),
+                 style=value_style or ("green" if closure else "red")),
+        )  # fmt: skip
     contacts = Table(title="contacts (object frame)")
     for name in ("finger", "state", "position [m]", "force [N]", "|f| [N]"):
         contacts.add_column(name)
@@ -158,6 +165,12 @@ def plain_line(snap: Snapshot) -> str:
             f"{case}.q_lrw_sum={_fmt(result.get('q_lrw_sum'))}",
             f"{case}.force_closure={str(result.get('force_closure')).lower()}",
         ]
+        lo, interval, p = band.lower_bound(m, case), band.interval(m, case), band.closure(m, case)
+        if lo is not None:
+            fields.append(f"{case}.q_lrw_lo={_fmt(lo)}")
+        if interval is not None and p is not None:
+            fields.append(f"{case}.q_lrw_band={_fmt(interval[0])}..{_fmt(interval[1])}")
+            fields.append(f"{case}.p_fc={p[0]:.3f}({p[1]:.3f}-{p[2]:.3f})")
     states = m.get("fingers") or {}
     fields.append(f"contacts={sum(1 for s in states.values() if s == 'contact')}/{len(states)}")
     fields.append(f"set_age={_fmt((m.get('age') or {}).get('set'), 4)}")

@@ -173,3 +173,35 @@ def test_the_monitor_sees_a_degraded_service_a_restart_and_a_servo_off(router: s
     assert "tactile degraded: port 0 lost" in texts
     assert "the hand's servo was off (fault)" in texts
     assert "tactile" in monitor.died  # a restart counts as a death for the exit code
+
+
+def test_a_holds_band_is_the_mean_over_its_distinct_monte_carlo_blocks() -> None:
+    from services.world.operator import band_summary
+    from services.world.results import band_cell, markdown, p_fc_cell
+
+    def block(seq: int, q05: float, mean: float, std: float, p: float) -> dict[str, Any]:
+        stats = {"n": 59, "mean": mean, "std": std, "q05": q05, "p_fc": p, "p_fc_low": p - 0.1, "p_fc_high": 1.0}
+        return {"n": 59, "seq": seq, "unit": {"q_lrw": stats, "q_lrw_sum": stats}, "measured": None}
+
+    first, second = block(1, 0.08, 0.1, 0.01, 0.9), block(2, 0.06, 0.09, 0.02, 1.0)
+    sets = [
+        {"unit": {"q_lrw": 0.1, "q_lrw_lo": lo}, "mc": b} for lo, b in ((0.05, first), (0.07, first), (0.06, second))
+    ]
+    out = band_summary(sets)
+    assert out["unit.q_lrw_lo"]["mean"] == pytest.approx(0.06)
+    band = out["band.unit.q_lrw"]
+    assert band["blocks"] == 2  # the first block came with two sets: counted once
+    assert band["q05"] == pytest.approx(0.07) and band["upper"] == pytest.approx((0.12 + 0.13) / 2)
+    assert out["p_fc.unit"] == pytest.approx(0.95)
+    assert out["band.measured.q_lrw"] is None and out["p_fc.measured"] is None  # not carried: none
+    row = {"valid": True, "unit.q_lrw": {"mean": 0.1, "std": 0.01}, **out}
+    assert band_cell(row, "unit.q_lrw").endswith("[0.07000, 0.12500]") and p_fc_cell(row) == "95%"
+    assert band_summary([{"unit": {"q_lrw": 0.1}}])["band.unit.q_lrw"] is None
+    invalid = {**row, "valid": False}
+    assert band_cell(invalid, "unit.q_lrw") == "invalid" and p_fc_cell(invalid) == ""
+    assert "[0.07000, 0.12500]" in markdown([{**row, "grasp": "I", "object": "o", "mu": 0.5, "samples": 3,
+                                              "truth.force_closure": None, "force_closure": 1.0, "reason": "",
+                                              **{f"truth.{k}": None for k in ("unit.q_lrw", "unit.q_lrw_sum",
+                                                 "measured.q_lrw", "measured.q_lrw_sum")},
+                                              "unit.q_lrw_sum": None, "measured.q_lrw": None,
+                                              "measured.q_lrw_sum": None}], "t")  # fmt: skip

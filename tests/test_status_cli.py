@@ -84,6 +84,26 @@ def test_watch_marks_old_metrics_stale_and_names_missing_streams() -> None:
     assert plain_line(waiting) == "waiting for metrics on graspq/r/quality/metrics (quality status: no reply)"
 
 
+def test_watch_shows_the_band_and_the_probability_of_force_closure() -> None:
+    stats = {"n": 59, "mean": 0.1, "std": 0.01, "q05": 0.085, "p_fc": 0.98, "p_fc_low": 0.91, "p_fc_high": 0.996}
+    with_band = {
+        **METRICS,
+        "unit": {**METRICS["unit"], "q_lrw_lo": 0.07, "q_lrw_sum_lo": 0.03},
+        "mc": {"n": 59, "unit": {"q_lrw": stats, "q_lrw_sum": {**stats, "mean": 0.05, "q05": 0.04}}, "measured": None},
+    }
+    line = plain_line(Snapshot("graspq/r/quality/metrics", with_band, 0.05, RUNNING, stale_after=1.0))
+    assert "unit.q_lrw_lo=0.070000" in line and "unit.q_lrw_band=0.085000..0.120000" in line
+    assert "unit.p_fc=0.980(0.910-0.996)" in line
+    assert "measured.q_lrw_band" not in line and "measured.q_lrw_lo" not in line  # not carried: not shown
+    console = Console(width=200, record=True)
+    console.print(render(Snapshot("graspq/r/quality/metrics", with_band, 0.05, RUNNING, stale_after=1.0)))
+    text = console.export_text()
+    assert "[0.085000, 0.120000]" in text and "98% (91-100)" in text and "0.070000" in text
+    console = Console(width=200, record=True)
+    console.print(render(Snapshot("graspq/r/quality/metrics", METRICS, 0.05, RUNNING, stale_after=1.0)))
+    assert "[" not in console.export_text().split("contacts")[0].split("force closure")[1]  # no band: none shown
+
+
 @pytest.fixture
 def router_endpoint() -> Iterator[str]:
     proc, endpoint = start_router()

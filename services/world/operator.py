@@ -14,6 +14,7 @@ import numpy as np
 import zenoh
 from scipy.spatial.transform import Rotation
 
+from common import band
 from common.client import get
 from common.keys import Keys
 from common.messages import Event, MessageError, Metrics, unpack_map
@@ -300,6 +301,27 @@ def summarise(
     out["force_closure"] = float(np.mean(closure)) if closure else None
     out["truth.force_closure"] = float(np.mean(truth_closure)) if truth_closure else None
     out["fingers_in_contact"] = sorted({c["finger"] for m in metrics for c in m.get("contacts", [])})
+    out.update(band_summary(metrics))
+    return out
+
+
+def band_summary(metrics: list[dict[str, Any]]) -> dict[str, Any]:
+    """The hold's uncertainty band, per case: the mean guaranteed lower bound of Q_LRW over its
+    sets (``<case>.q_lrw_lo``), and over its distinct Monte Carlo blocks the mean q05 and
+    mean + 2 std (``band.<case>.q_lrw``) and the mean probability of force closure
+    (``p_fc.<case>``). None where the band is off or no block came."""
+    blocks = {int(m["mc"]["seq"]): m for m in metrics if isinstance(m.get("mc"), dict) and "seq" in m["mc"]}
+    out: dict[str, Any] = {}
+    for case in CASES:
+        lows = [lo for m in metrics if (lo := band.lower_bound(m, case)) is not None]
+        out[f"{case}.q_lrw_lo"] = _stats(lows)
+        intervals = [i for m in blocks.values() if (i := band.interval(m, case)) is not None]
+        closures = [p[0] for m in blocks.values() if (p := band.closure(m, case)) is not None]
+        out[f"band.{case}.q_lrw"] = (
+            {"q05": float(np.mean([i[0] for i in intervals])), "upper": float(np.mean([i[1] for i in intervals])),
+             "blocks": len(intervals)} if intervals else None
+        )  # fmt: skip
+        out[f"p_fc.{case}"] = float(np.mean(closures)) if closures else None
     return out
 
 

@@ -32,6 +32,20 @@ def measured_cell(row: dict[str, Any], key: str, mark: str = "invalid") -> str:
     return cell(row.get(key)) if row.get("valid", True) else mark
 
 
+def band_cell(row: dict[str, Any], key: str) -> str:
+    """A Q_LRW cell with its Monte Carlo band: ``0.00317 ± 0.00020 [0.00281, 0.00349]``."""
+    text = measured_cell(row, key)
+    found = row.get(f"band.{key.replace('.q_lrw', '')}.q_lrw") if key.endswith(".q_lrw") else None
+    if row.get("valid", True) and found:
+        text += f" [{found['q05']:.5f}, {found['upper']:.5f}]"
+    return text
+
+
+def p_fc_cell(row: dict[str, Any]) -> str:
+    p = row.get("p_fc.unit")
+    return "" if p is None or not row.get("valid", True) else f"{p:.0%}"
+
+
 def validity(row: dict[str, Any], why: bool = True) -> str:
     """``yes``, or ``no`` and the reason (``why``; the console prints the reasons below the table)."""
     if row.get("valid", True):
@@ -71,13 +85,15 @@ def _closure(row: dict[str, Any], mark: str = "invalid") -> str:
 
 
 def markdown(rows: list[dict[str, Any]], title: str) -> str:
-    head = ["Grasp", "Object", "mu", "n", *(label for _, label in COLUMNS), "FC (truth)", "Valid"]
+    head = ["Grasp", "Object", "mu", "n", *(label for _, label in COLUMNS), "FC (truth)", "P(FC)", "Valid"]
     lines = [
         f"# {title}",
         "",
         "Mean ± standard deviation over each grasp's hold window (N; rho = 1).",
         "Case A: unit primitive forces; case B: primitives of the measured force magnitude.",
         "Q_LRW: each finger force bounded; Q'_LRW: the sum of finger forces bounded.",
+        "[q05, mean + 2 sd]: the uncertainty band (Monte Carlo over the error model, mean over the hold);",
+        "P(FC): the share of perturbed grasps in force closure, case A (docs/quality.md, Uncertainty).",
         "An invalid grasp was not measured (a fault, a dead service, a stale stream, too few metrics);",
         "its Valid cell says why.",
         "",
@@ -90,8 +106,9 @@ def markdown(rows: list[dict[str, Any]], title: str) -> str:
             row["object"],
             f"{row['mu']:.1f}",
             str(row["samples"]),
-            *(measured_cell(row, key) for key, _ in COLUMNS),
+            *(band_cell(row, key) for key, _ in COLUMNS),
             _closure(row),
+            p_fc_cell(row),
             validity(row).replace("|", "/"),
         ]
         lines.append("| " + " | ".join(cells) + " |")
@@ -105,6 +122,20 @@ def markdown(rows: list[dict[str, Any]], title: str) -> str:
     for row in rows:
         lines.append("| " + row["grasp"] + " | " + " | ".join(cell(row.get(f"truth.{k}")) for k, _ in COLUMNS) + " |")
     return "\n".join(lines) + "\n"
+
+
+#: the band's CSV columns per case (appended after the others)
+BAND_FIELDS = ("q_lrw_lo.mean", "q_lrw_band.q05", "q_lrw_band.upper", "p_fc")
+
+
+def band_value(row: dict[str, Any], case: str, name: str) -> float | None:
+    if not row.get("valid", True):
+        return None
+    if name == "q_lrw_lo.mean":
+        return (row.get(f"{case}.q_lrw_lo") or {}).get("mean")
+    if name == "p_fc":
+        return row.get(f"p_fc.{case}")
+    return (row.get(f"band.{case}.q_lrw") or {}).get(name.split(".")[1])
 
 
 def write(rows: list[dict[str, Any]], folder: Path, title: str) -> list[Path]:
@@ -127,6 +158,7 @@ def write(rows: list[dict[str, Any]], folder: Path, title: str) -> list[Path]:
                 "truth_force_closure",
                 *(f"{k}.{s}" for k in keys for s in ("mean", "std")),
                 *(f"truth.{k}.{s}" for k in keys for s in ("mean", "std")),
+                *(f"{c}.{f}" for c in ("unit", "measured") for f in BAND_FIELDS),
             ]
         )
         for row in rows:
@@ -142,6 +174,7 @@ def write(rows: list[dict[str, Any]], folder: Path, title: str) -> list[Path]:
                     row.get("truth.force_closure"),
                     *(row[k][s] for k in keys for s in ("mean", "std")),
                     *(row[f"truth.{k}"][s] for k in keys for s in ("mean", "std")),
+                    *(band_value(row, c, f) for c in ("unit", "measured") for f in BAND_FIELDS),
                 ]
             )
     js = folder / "results.json"
