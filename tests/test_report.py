@@ -182,6 +182,10 @@ def expect_stats(rows: dict[str, Any], sets: list[dict[str, Any]]) -> None:
         assert (got["min"], got["max"]) == (values.min(), values.max()), key
     closed = [m["unit"]["force_closure"] for m in sets]
     assert rows["force_closure"] == pytest.approx(sum(closed) / len(closed))
+    lows = [m["unit"]["q_lrw_lo"] for m in sets]  # the guaranteed lower bound the pipeline gives each set
+    assert rows["unit.q_lrw_lo"]["mean"] == pytest.approx(np.mean(lows), rel=1e-12, abs=1e-15)
+    # graspq rescore runs no Monte Carlo thread: no block, so no band and no P(FC), never a zero
+    assert rows["band.unit.q_lrw"] is None and rows["p_fc.unit"] is None
 
 
 # ----------------------------------------------------------------------------------- tests

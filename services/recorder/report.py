@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from rich.console import Console
 from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn
 
+from common import band
 from common.errors import GraspqError
 from common.keys import PREFIX, check_rig
 from common.messages import FINGERS, Event, Forces, MessageError, Metrics
@@ -62,6 +63,10 @@ SET_COLUMNS = (
     "fingers",  # bit i: FINGERS[i] in contact
     *(f"state.{state}" for state in UNUSABLE),  # bit i: FINGERS[i]'s sensor in that state
     "mu",
+    # the uncertainty band, case A: the set's guaranteed lower bound, its Monte Carlo block (seq,
+    # q05, mean + 2 std, probability of force closure); NaN where the set carries none
+    "unit.q_lrw_lo",
+    *(f"mc.{name}" for name in ("seq", "q05", "upper", "p_fc")),
 )
 EXIT_OK, EXIT_BAD, EXIT_INVALID = 0, 2, 3
 
@@ -219,6 +224,16 @@ class Collector:
         params = m.data.get("params") or {}
         mask = sum(1 << FINGERS.index(c["finger"]) for c in contacts if c.get("finger") in FINGERS)
         values = {"stamp": stamp, "fingers": mask, "mu": float(params.get("mu", math.nan))}
+        lo, interval, closure = (
+            band.lower_bound(m.data, "unit"),
+            band.interval(m.data, "unit"),
+            band.closure(m.data, "unit"),
+        )
+        seq = (m.data.get("mc") or {}).get("seq") if interval is not None and closure is not None else None
+        values["unit.q_lrw_lo"] = math.nan if lo is None else lo
+        values["mc.seq"] = float(seq) if isinstance(seq, int) else math.nan
+        values["mc.q05"], values["mc.upper"] = interval if interval is not None and seq is not None else (math.nan,) * 2
+        values["mc.p_fc"] = closure[0] if closure is not None and seq is not None else math.nan
         states = m.data.get("fingers") or {}
         for state in UNUSABLE:
             values[f"state.{state}"] = sum(1 << i for i, f in enumerate(FINGERS) if states.get(f) == state)
@@ -640,9 +655,28 @@ def row_of(seg: Segment, rec: Recording) -> dict[str, Any]:
     for key, _ in COLUMNS:
         row[key] = stats(sets[key][idx]) if valid else dict.fromkeys(STATS)
     row["force_closure"] = float(sets["unit.force_closure"][idx].mean()) if valid and len(idx) else None
+    row.update(band_of(sets, idx, valid))
     masks = np.bitwise_or.reduce(sets["fingers"][idx].astype(np.int64)) if len(idx) else 0
     row["fingers_in_contact"] = [f for i, f in enumerate(FINGERS) if (int(masks) >> i) & 1]
     return row
+
+
+def band_of(sets: dict[str, Array], idx: NDArray[np.int64], valid: bool) -> dict[str, Any]:
+    """The segment's band, case A, as ``graspq up`` gives it (services/world/operator.py): the
+    mean lower bound over its sets; over its distinct Monte Carlo blocks, the mean q05 and
+    mean + 2 std and the mean probability of force closure. None where it carries none."""
+    seqs = sets["mc.seq"][idx]
+    known = np.isfinite(seqs)
+    _, first = np.unique(seqs[known], return_index=True)
+    blocks = idx[known][first]
+    has = valid and blocks.size > 0
+    return {
+        "unit.q_lrw_lo": stats(sets["unit.q_lrw_lo"][idx]) if valid else dict.fromkeys(STATS),
+        "band.unit.q_lrw": {"q05": float(sets["mc.q05"][blocks].mean()),
+                            "upper": float(sets["mc.upper"][blocks].mean()), "blocks": int(blocks.size)}
+        if has else None,
+        "p_fc.unit": float(sets["mc.p_fc"][blocks].mean()) if has else None,
+    }  # fmt: skip
 
 
 # ---------------------------------------------------------------------------- the table
@@ -655,13 +689,15 @@ def spread(found: dict[str, Any] | None) -> str:
 
 
 def markdown(rows: list[dict[str, Any]], title: str, notes: list[str]) -> str:
-    head = ["Segment", "Object", "mu", "t (s)", "n", *(label for _, label in COLUMNS), "FC", "Valid"]
+    head = ["Segment", "Object", "mu", "t (s)", "n", *(label for _, label in COLUMNS), "FC", "P(FC)", "Valid"]
     lines = [
         f"# {title}",
         "",
         "Mean ± standard deviation (min to max) over each segment's sets, N.",
         "Case A: unit primitive forces; case B: primitives of the measured force magnitude.",
         "Q_LRW: each finger force bounded; Q'_LRW: the sum of finger forces bounded; FC: sets in force closure.",
+        "[q05, mean + 2 sd]: the uncertainty band of A: Q_LRW (Monte Carlo over the error model, mean over the",
+        "segment's blocks); P(FC): the share of perturbed grasps in force closure (docs/quality.md, Uncertainty).",
         "An invalid segment's values are left empty; its Valid cell says why (docs/report.md).",
         *notes,
         "",
@@ -676,12 +712,27 @@ def markdown(rows: list[dict[str, Any]], title: str, notes: list[str]) -> str:
             "" if row["mu"] is None else f"{row['mu']:g}",
             f"{row['start_s']:.2f} to {row['end_s']:.2f}",
             str(row["samples"]),
-            *(spread(row[key]) for key, _ in COLUMNS),
+            *(spread(row[key]) + band_text(row, key) for key, _ in COLUMNS),
             fc,
+            "" if row.get("p_fc.unit") is None else f"{row['p_fc.unit']:.0%}",
             validity(row).replace("|", "/"),
         ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def band_text(row: dict[str, Any], key: str) -> str:
+    found = row.get("band.unit.q_lrw") if key == "unit.q_lrw" else None
+    return f" [{found['q05']:.5f}, {found['upper']:.5f}]" if found else ""
+
+
+#: the band's CSV columns, after the others
+BAND_CSV = ("unit.q_lrw_lo.mean", "band.unit.q_lrw.q05", "band.unit.q_lrw.upper", "p_fc.unit")
+
+
+def band_csv(row: dict[str, Any]) -> list[float | None]:
+    found = row.get("band.unit.q_lrw") or {}
+    return [row["unit.q_lrw_lo"]["mean"], found.get("q05"), found.get("upper"), row.get("p_fc.unit")]
 
 
 CSV_HEAD = ["grasp", "trial", "source", "object", "mu", "samples", "expected", "start_s", "end_s", "valid", "reason",
@@ -693,9 +744,10 @@ def write_table(rows: list[dict[str, Any]], out: Path, title: str, notes: list[s
     md.write_text(markdown(rows, title, notes))
     with csv_path.open("w", newline="") as handle:
         writer = csv.writer(handle)
-        writer.writerow([*CSV_HEAD, *(f"{key}.{s}" for key, _ in COLUMNS for s in STATS)])
+        writer.writerow([*CSV_HEAD, *(f"{key}.{s}" for key, _ in COLUMNS for s in STATS), *BAND_CSV])
         for row in rows:
-            writer.writerow([*(row[k] for k in CSV_HEAD), *(row[key][s] for key, _ in COLUMNS for s in STATS)])
+            values = [row[key][s] for key, _ in COLUMNS for s in STATS]
+            writer.writerow([*(row[k] for k in CSV_HEAD), *values, *band_csv(row)])
     js.write_text(json.dumps(rows, indent=2))
     return [md, csv_path, js]
 
