@@ -118,6 +118,18 @@ class Client(Closeable):
         """Score a grasp description remotely (the ``evaluate`` contract)."""
         return dict(self._one(self.keys.of("quality", "evaluate"), grasp, timeout))
 
+    def evaluate_batch(self, grasps: list[dict[str, Any]], per_query: int = 100, timeout: float = 30.0) -> list[Any]:
+        """Score many grasp descriptions remotely, ``per_query`` to a query (each query must fit the
+        service's ``max_request`` bytes, 64 KiB by default: about 200 three-contact grasps). One
+        result per grasp in order: the ``evaluate`` output, or ``{"error": ...}`` for a bad one."""
+        if not 1 <= per_query <= 256:
+            raise ValueError(f"per_query: {per_query} must be 1-256 (the service takes at most 256 a query)")
+        out: list[Any] = []
+        key = self.keys.of("quality", "evaluate")
+        for start in range(0, len(grasps), per_query):
+            out += list(self._one(key, {"grasps": grasps[start : start + per_query]}, timeout)["results"])
+        return out
+
     def params(self, timeout: float = 5.0, **changes: Any) -> dict[str, Any]:
         """Read the quality parameters; keyword arguments change them (``mu=0.4``)."""
         return dict(self._one(self.keys.of("quality", "params"), changes or None, timeout))

@@ -216,6 +216,27 @@ def test_malformed_reordered_and_duplicate_inputs_are_counted(router: str, quali
             wait_for(lambda: fake.send(time.time()) or got, timeout=10)
 
 
+def test_a_batch_of_grasps_in_one_query_each_scored_or_refused_alone(router: str, quality: Proc) -> None:
+    base = {"mu": MU, "edges": 6, "rho": 1.0, "reference": [0, 0, 0], "contacts": true_contacts()}
+    grasps = [{**base, "mu": mu} for mu in np.linspace(0.2, 0.9, 150)]
+    grasps[7] = {**base, "edges": 2}  # one bad grasp among them
+    with Client(RIG, [router]) as c:
+        results = c.evaluate_batch(grasps, per_query=100)  # two queries
+        assert len(results) == len(grasps)
+        assert "edges" in results[7]["error"] and results[7]["error"].startswith("grasps[7]:")
+        for grasp, result in zip(grasps, results, strict=True):
+            if grasp is not grasps[7]:
+                assert result == evaluate(grasp)
+        with pytest.raises(QueryError, match="at most 256"):
+            c._one(c.keys.of("quality", "evaluate"), {"grasps": [{}] * 257}, 10.0)
+        with pytest.raises(QueryError, match="unknown field 'mu'"):
+            c._one(c.keys.of("quality", "evaluate"), {"grasps": [base], "mu": 0.3}, 10.0)
+        with pytest.raises(ValueError, match="per_query"):
+            c.evaluate_batch(grasps, per_query=0)
+        status = c.status("quality")
+    assert status["counters"]["evaluated_grasps"] == 150 and status["counters"]["dropped"]["bad_evaluate_grasp"] == 1
+
+
 def test_queries_from_a_separate_process(router: str, quality: Proc) -> None:
     grasp = {"mu": MU, "edges": 6, "rho": 1.0, "reference": [0, 0, 0], "contacts": true_contacts()}
     with Client(RIG, [router]) as c:

@@ -32,6 +32,9 @@ CHANNEL = 1024  # samples each input channel holds for the worker (a second of f
 #: publisher (its seq starts again), not a loss
 MAX_SEQ_GAP = 100_000
 WATCH_PERIOD = 0.1  # s between checks for silent streams
+#: grasps one batch evaluate query may hold: they are scored on a Zenoh thread, sharing the GIL
+#: with the metrics worker, so a batch is kept to about a tenth of a second of work
+MAX_BATCH = 256
 #: sets failing in a row (or for a second) that make the state ``error``: one odd set is a bad
 #: sample, a run of them is the params or the rig
 FAIL_RUN = 10
@@ -359,14 +362,38 @@ class QualityPipeline:
         from services.quality import evaluate
 
         try:
-            grasp, as_json = decode_request(query, self.config.max_request)
-            result = evaluate(grasp)
+            request, as_json = decode_request(query, self.config.max_request)
+            batch = isinstance(request, dict) and "grasps" in request
+            result = self._evaluate_batch(request) if batch else evaluate(request)
         except ValueError as exc:
             self.svc.counters.drop("bad_evaluate_request", str(exc), self.svc.log)
             query.reply_err(str(exc))
             return
         self.svc.counters.inc("evaluate_requests")
         self._reply(query, "evaluate", result, as_json)
+
+    def _evaluate_batch(self, request: dict[str, Any]) -> dict[str, Any]:
+        """``{"grasps": [...]}`` -> ``{"results": [...]}``, one ``evaluate`` output per grasp in
+        order; a bad grasp gets ``{"error": ...}`` in its place and never fails the others."""
+        from services.quality import evaluate
+
+        grasps = request["grasps"]
+        if set(request) != {"grasps"}:
+            other = sorted(set(request) - {"grasps"})[0]
+            raise ValueError(f"batch: unknown field {other!r} (a batch holds grasps only)")
+        if not isinstance(grasps, list):
+            raise ValueError("grasps: expected a list of grasp descriptions")
+        if len(grasps) > MAX_BATCH:
+            raise ValueError(f"grasps: {len(grasps)} in one query, at most {MAX_BATCH} (Client.evaluate_batch splits)")
+        results: list[dict[str, Any]] = []
+        for i, grasp in enumerate(grasps):
+            try:
+                results.append(evaluate(grasp))
+            except ValueError as exc:
+                self.svc.counters.drop("bad_evaluate_grasp", f"grasps[{i}]: {exc}", self.svc.log)
+                results.append({"error": f"grasps[{i}]: {exc}"})
+        self.svc.counters.inc("evaluated_grasps", len(grasps))
+        return {"results": results}
 
     def on_params_query(self, query: zenoh.Query) -> None:
         try:
