@@ -22,9 +22,11 @@ from common.service import Counters
 from services.quality.core.contacts import ContactModel
 from services.recorder import plots
 from services.recorder.mcapio import Reading
+from services.recorder.reading import Decimator, Keeper, read
 from services.recorder.record import McapSink, RecordConfig
-from services.recorder.report import Decimator, Keeper, main, read, report, row_of, segments, shades_of
+from services.recorder.report import main, report, shades_of
 from services.recorder.rescore import main as rescore_main
+from services.recorder.segments import row_of, segments
 from tests.helpers import Proc
 
 pytestmark = [pytest.mark.core, pytest.mark.timeout(180)]

@@ -278,7 +278,8 @@ def main(argv: list[str] | None = None) -> int:
 def report_recording(recording: Path, folder: Path, console: Console) -> None:
     """``graspq report`` of the run's recording into ``folder``: the same grasps from the file,
     with the plots. It never changes the run's exit code: the table above is the run's verdict."""
-    from services.recorder.report import ReportError, report
+    from services.recorder.reading import ReportError
+    from services.recorder.report import report
 
     try:
         report(recording, folder, overwrite=True, log=lambda line: console.print(line, highlight=False))
