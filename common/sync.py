@@ -69,6 +69,7 @@ class Sampled:
     value: np.ndarray
     age: float
     interpolated: bool
+    seqs: tuple[int, int] = (-1, -1)  # the seq of the samples it came from (the same twice when held)
 
 
 class StreamBuffer:
@@ -143,13 +144,14 @@ class StreamBuffer:
             i0, i1 = bracket
             t0, t1 = self._stamps[i0], self._stamps[i1]
             v0, v1 = self._values[i0], self._values[i1]
+            seqs = (self._seqs[i0], self._seqs[i1])
         if i0 == i1:
             age = stamp - t0
-            return Sampled(v0, age, False) if age <= max_age else None
+            return Sampled(v0, age, False, seqs) if age <= max_age else None
         age = max(stamp - t0, t1 - stamp)
         if age > max_age:
             return None
-        return Sampled(self.interpolate(v0, v1, (stamp - t0) / (t1 - t0)), age, True)
+        return Sampled(self.interpolate(v0, v1, (stamp - t0) / (t1 - t0)), age, True, seqs)
 
     def interpolate(self, v0: np.ndarray, v1: np.ndarray, s: float) -> np.ndarray:
         """Linear interpolation, s in [0, 1]."""

@@ -134,6 +134,8 @@ class QualityPipeline:
         #: seq of the newest sample received on each stream: a set's ``inputs``, which lets
         #: ``graspq rescore`` give each recorded set exactly the samples the live one had
         self.inputs: dict[str, int] = {}
+        #: seq of the two samples of each stream the set's data came from (once twice when held)
+        self._used: dict[str, list[int]] = {}
 
     # inputs: taken from their channels by the worker (``_drain``), so they only decode and store
     def subscribe(self, session: zenoh.Session) -> None:
@@ -479,8 +481,10 @@ class QualityPipeline:
 
             palm = pose_matrix(hand.value[:3], hand.value[3:]) @ self.config.palm_in_hand_receiver
         ages = {"joints": q.age, "pose": pose.age}
+        self._used = {"joints": list(q.seqs), "pose": list(pose.seqs)}
         if hand is not None:
             ages["hand_pose"] = hand.age
+            self._used["hand_pose"] = list(hand.seqs)
         return q.value, pose.value, palm, ages
 
     def process(self, forces: Forces) -> dict[str, Any] | None:
@@ -509,6 +513,7 @@ class QualityPipeline:
             "age": {**ages, "set": self.clock() - forces.stamp},
             "held": [name for name, age in ages.items() if age > self.config.max_age],
             "inputs": dict(self.inputs),
+            "used": self._used,
             "compute_time": time.perf_counter() - started,
         }
         if block is not None:

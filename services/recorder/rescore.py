@@ -85,6 +85,15 @@ class Tally:
         return ", ".join(parts)
 
 
+def differing(new: dict[str, Any], live: dict[str, Any]) -> list[str]:
+    """The streams whose data came from other samples than the live set's: the two samples each
+    interpolated between (``used``), or, in metrics recorded before ``used``, their ``age``."""
+    if isinstance(live.get("used"), dict):
+        return sorted(s for s in set(new["used"]) | set(live["used"]) if new["used"].get(s) != live["used"].get(s))
+    live_age = live.get("age") or {}
+    return [s for s, age in new["age"].items() if s != "set" and not same(age, live_age.get(s))]
+
+
 def same(a: Any, b: Any) -> bool:
     """Two recorded ages (s, or None) agree: the set was formed from the same samples."""
     if a is None or b is None:
@@ -260,8 +269,7 @@ class Rescorer:
             return
         metrics["compute_time"] = time.perf_counter() - started
         if recorded:
-            live_age = recorded.get("age") or {}
-            differ = [s for s, age in metrics["age"].items() if s != "set" and not same(age, live_age.get(s))]
+            differ = differing(metrics, recorded)
             metrics["rescored"] = {"seq": recorded.get("seq"), "inputs_differ": differ}
             if differ:
                 self.tally.differ += 1
