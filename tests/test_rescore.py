@@ -199,6 +199,23 @@ def test_a_cut_recording_is_rescored_to_its_last_chunk(tmp_path: Path, capsys: p
     assert 0 < len(scored) < 300
 
 
+def test_a_metrics_message_without_a_stamp_is_skipped_and_counted(tmp_path: Path) -> None:
+    from common.messages import pack
+    from services.recorder.rescore import build, parser, rescore
+
+    path, out = tmp_path / "odd.mcap", tmp_path / "out.mcap"
+    with open(path, "wb") as stream:
+        sink = McapSink(stream, RecordConfig(rig=RIG, output=str(path)), Counters())
+        sink.write(time.time_ns(), f"graspq/{RIG}/quality/metrics", pack({"v": 1, "seq": 1, "inputs": {}}))
+        sink.finish({})
+    config = build(
+        parser().parse_args([str(path), "-o", str(out), "--quality-config", str(ROOT / "config/quality.yaml")])
+    )
+    tally = rescore(config, progress=False)
+    assert (tally.recorded, tally.malformed, tally.scored) == (1, 1, 0)
+    assert "1 malformed" in tally.line()
+
+
 def test_bad_input_is_one_sentence_and_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     raw, with_old_metrics = tmp_path / "raw.mcap", tmp_path / "old.mcap"
     synthetic(raw, seconds=0.2)

@@ -68,6 +68,7 @@ class Tally:
     missing: int = 0  # recorded sets whose inputs are not all in the recording
     failed: int = 0  # sets that raised (quality_error, as live)
     differ: int = 0  # recorded sets re-formed from other samples than the live service had
+    malformed: int = 0  # recorded metrics without a stamp (not written by a graspq quality service)
     copied: int = 0  # other messages copied through
     complete: bool = True
     error: str = ""
@@ -77,7 +78,7 @@ class Tally:
         parts = [f"{self.scored:,} sets scored"]
         if self.recorded:
             parts.append(f"of {self.recorded:,} recorded")
-        for name in ("stale", "missing", "failed"):
+        for name in ("stale", "missing", "failed", "malformed"):
             if getattr(self, name):
                 parts.append(f"{getattr(self, name):,} {name}")
         if self.differ:
@@ -141,6 +142,7 @@ class Rescorer:
         self.rig: str | None = config.rig
         self._params: dict[str, QualityParams] = {}
         self._last_stamp = -1e300
+        self._head: dict[str, Any] | None = None  # the first waiting set, parsed
 
     def stream_of(self, path: str) -> str | None:
         if path == self.hand_pose_path:
@@ -194,8 +196,15 @@ class Rescorer:
         LOOKAHEAD s of the file (or at its end) is counted ``missing`` and not scored."""
         while self.sets:
             rec = self.sets[0]
-            metrics = json.loads(rec.data)
+            metrics = self._head if self._head is not None else json.loads(rec.data)
+            self._head = metrics  # parsed once while it waits for its inputs
             inputs = metrics.get("inputs")
+            stamp = metrics.get("stamp")
+            if not isinstance(stamp, int | float) or isinstance(stamp, bool):
+                self.sets.popleft()
+                self._head = None
+                self.tally.malformed += 1  # not a metrics message graspq wrote: skipped, counted
+                continue
             if not isinstance(inputs, dict):
                 raise ValueError(
                     f"{self.config.source}: quality/metrics carry no inputs (recorded before graspq "
@@ -205,9 +214,11 @@ class Rescorer:
                 if not final and log_time - rec.log_time < LOOKAHEAD * 1e9:
                     return
                 self.sets.popleft()
+                self._head = None
                 self.tally.missing += 1
                 continue
             self.sets.popleft()
+            self._head = None
             for stream, seq in inputs.items():
                 if stream in self.feeders:
                     self.feed_until(stream, seq)
