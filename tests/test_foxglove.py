@@ -163,7 +163,14 @@ def test_a_websocket_client_receives_every_channel(router: str, tmp_path: Path) 
         assert {t["child_frame_id"] for t in tf["transforms"]} & {"object", "palm"}
         update = MessageToDict(decoder(SceneUpdate).FromString(got["/contacts"]), preserving_proto_field_name=True)
         assert "spheres" in {e["id"]: e for e in update["entities"]}["contact/thumb"]
-        status = query_map(session, f"graspq/{RIG}/foxglove/status")[0]
+        bad = pack({"v": 1, "stamp": time.time(), "seq": 1})  # a map, but no joint angles
+        session.put(f"graspq/{RIG}/hand/joints", bad, encoding=zenoh.Encoding(ENCODING))
+
+        def dropped() -> dict[str, Any] | None:
+            status = query_map(session, f"graspq/{RIG}/foxglove/status")[0]
+            return status if status["counters"]["dropped"].get("malformed_hand_joints") else None
+
+        status = wait_for(dropped, timeout=10)
         assert status["state"] == "running" and status["device"]["port"] == port, status
 
 

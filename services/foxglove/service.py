@@ -7,7 +7,6 @@ holds up Zenoh. docs/foxglove.md.
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 from dataclasses import dataclass, field
@@ -17,7 +16,7 @@ import foxglove
 import zenoh
 from foxglove.channels import FrameTransformsChannel, SceneUpdateChannel
 
-from common.messages import Joints, MessageError, Pose
+from common.messages import Forces, Joints, MessageError, Metrics, Pose
 from common.service import Service, ServiceConfig
 from services.foxglove import scene
 from services.quality.core.contacts import ContactModel
@@ -25,8 +24,14 @@ from services.recorder.mcapio import NotRecordable, to_json
 from services.recorder.schemas import load as load_schema
 from services.recorder.schemas import schema_name
 
-#: the key paths sent as JSON channels (Foxglove's Plot panel reads their fields)
-PLOTTED = ("quality/metrics", "tactile/forces", "hand/joints", "tracker/pose")
+#: the key paths sent as JSON channels (Foxglove's Plot panel reads their fields), with their messages
+DECODERS: dict[str, type[Metrics | Forces | Joints | Pose]] = {
+    "quality/metrics": Metrics,
+    "tactile/forces": Forces,
+    "hand/joints": Joints,
+    "tracker/pose": Pose,
+}
+PLOTTED = tuple(DECODERS)
 
 
 @dataclass
@@ -78,30 +83,30 @@ class Viewer:
         }
 
     def send(self, path: str, payload: bytes) -> None:
-        """One sample of ``path`` onto its channels; a bad one is counted and dropped."""
+        """One sample of ``path`` onto its channels, once its message decodes (a bad one is counted
+        and dropped, never shown)."""
+        name = path.replace("/", "_")
         try:
+            msg = DECODERS[path].decode(payload)
             converted = to_json(payload)
+        except MessageError as exc:
+            self.svc.counters.drop(f"malformed_{name}", str(exc), self.svc.log)
+            return
         except NotRecordable as exc:
-            self.svc.counters.drop(f"{exc.reason}_{path.replace('/', '_')}", str(exc), self.svc.log)
+            self.svc.counters.drop(f"{exc.reason}_{name}", str(exc), self.svc.log)
             return
         log_time = time.time_ns()
         self.plotted[path].log(converted.data, log_time=log_time)
         contact = self.config.contact
-        try:
-            if path == "hand/joints":
-                joints = Joints.decode(payload)
-                update = scene.hand_transforms(
-                    joints.stamp, joints.position, contact.hand, contact.mounts, contact.palm_in_tracker
-                )
-                self.tf.log(update, log_time=log_time)
-            elif path == "tracker/pose":
-                pose = Pose.decode(payload)
-                self.tf.log(scene.pose_transforms(pose.stamp, pose.position, pose.orientation), log_time=log_time)
-            elif path == "quality/metrics":
-                self.contacts.log(scene.contacts_scene(json.loads(converted.data)), log_time=log_time)
-        except (MessageError, KeyError, TypeError, ValueError) as exc:
-            self.svc.counters.drop(f"malformed_{path.replace('/', '_')}", f"{type(exc).__name__}: {exc}", self.svc.log)
-            return
+        if isinstance(msg, Joints):
+            update = scene.hand_transforms(
+                msg.stamp, msg.position, contact.hand, contact.mounts, contact.palm_in_tracker
+            )
+            self.tf.log(update, log_time=log_time)
+        elif isinstance(msg, Pose):
+            self.tf.log(scene.pose_transforms(msg.stamp, msg.position, msg.orientation), log_time=log_time)
+        elif isinstance(msg, Metrics):
+            self.contacts.log(scene.contacts_scene({"stamp": msg.stamp, **msg.data}), log_time=log_time)
         self.svc.counters.inc("sent")
 
 
