@@ -12,8 +12,10 @@ the no-fault run made first in the same process), the metrics' age at the client
 force stamp: four link crossings, device -> router -> quality -> router -> client) p50/p99, the
 age at publication (``age.set``: two crossings) p99, and the longest gap between two metrics.
 Target: with 20 ms and 5 %, >= 80 % of the rate and p99 age <= 150 ms.
-A last row runs the worst case over Zenoh's UDP links instead (``BENCH_NET_UDP=0`` leaves it out):
-not how graspq is configured, a measure of what best-effort transport would give.
+Two last rows run the worst case again (``BENCH_NET_UDP=0`` leaves them out): with graspq's
+``--streams udp`` (``tcp+udp``: the streams best effort on a UDP link beside each TCP link, which
+keeps the commands and queries), and over Zenoh's UDP links alone (``udp``: a measure of what
+best-effort transport gives, not a set-up to use: nothing is retransmitted, queries included).
 ``BENCH_NET_S`` sets the seconds measured per case (default 20).
 """
 
@@ -34,8 +36,8 @@ from tests.netlab import Lab, missing_tools, state_env
 
 RIG = "benchnet"
 CASES = ((0.0, 0.0, "tcp"), (0.0, 5.0, "tcp"), (20.0, 0.0, "tcp"), (20.0, 5.0, "tcp"))
-#: the worst case again over Zenoh's UDP links: what best-effort transport would give
-EXTRA = ((20.0, 5.0, "udp"),)
+#: the worst case again with ``--streams udp``, and over Zenoh's UDP links alone
+EXTRA = ((20.0, 5.0, "tcp+udp"), (20.0, 5.0, "udp"))
 TARGET_SHARE, TARGET_P99_MS = 0.80, 150.0
 
 
@@ -106,12 +108,17 @@ def main() -> int:
     if worst.get("error") or not base:
         print("network: target (20 ms, 5 %: >= 80 % of the rate, p99 age <= 150 ms) not measured")
         return 0
-    share, p99 = worst["rate"] / base, worst["p99_age_ms"]
-    met = share >= TARGET_SHARE and p99 is not None and p99 <= TARGET_P99_MS
-    print(
-        f"network: target at 20 ms and 5 %: {100 * share:.0f} % of the rate (>= 80 %), "
-        f"p99 age {p99:.0f} ms (<= 150 ms): {'met' if met else 'MISSED'}"
-    )
+    for _, _, t, r in [rows[len(CASES) - 1], *rows[len(CASES) :]]:
+        if r.get("error") or t == "udp":
+            continue
+        share, p99 = r["rate"] / base, r["p99_age_ms"]
+        met = share >= TARGET_SHARE and p99 is not None and p99 <= TARGET_P99_MS
+        state = (r.get("quality") or {}).get("state", "?")
+        said = "" if met else f"; quality's state: {state}"
+        print(
+            f"network: target at 20 ms and 5 %, {t}: {100 * share:.0f} % of the rate (>= 80 %), "
+            f"p99 age {p99:.0f} ms (<= 150 ms): {'met' if met else 'MISSED'}{said}"
+        )
     return 0
 
 

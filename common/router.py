@@ -39,7 +39,8 @@ def run_router(
     for key, value in flatten(settings or {}):
         config.insert_json5(key, json.dumps(value))
     with zenoh.open(config) as session:
-        log.info("router %s listening on %s", session.zid(), ", ".join(options.listen))
+        listening = json.loads(config.get_json("listen/endpoints"))  # with --streams udp's UDP twins
+        log.info("router %s listening on %s", session.zid(), ", ".join(map(str, listening)))
         if ready is not None:
             ready.set()
         stop.wait()

@@ -158,13 +158,18 @@ class Service(Closeable):
         self._declared.append(entity)
         return entity
 
-    def publisher(self, key: str, *, drop: bool = False) -> zenoh.Publisher:
+    def publisher(self, key: str, *, drop: bool = False, stream: bool | None = None) -> zenoh.Publisher:
         """A msgpack publisher; ``drop`` lets a congested stream lose its oldest samples. Express:
         each sample is sent at once rather than batched (the streams are small and latency-bound;
-        docs/performance.md)."""
+        docs/performance.md). ``stream`` (default: ``drop``) marks a high-rate stream, sent best
+        effort, so on the UDP link, with ``--streams udp``."""
         congestion = zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK
+        best_effort = (drop if stream is None else stream) and self.config.zenoh.streams == "udp"
+        reliability = zenoh.Reliability.BEST_EFFORT if best_effort else zenoh.Reliability.RELIABLE
         encoding = zenoh.Encoding(ENCODING)
-        pub = self.session.declare_publisher(key, encoding=encoding, congestion_control=congestion, express=True)
+        pub = self.session.declare_publisher(
+            key, encoding=encoding, congestion_control=congestion, express=True, reliability=reliability
+        )
         return self.declare(pub)
 
     def subscribe(

@@ -2,7 +2,7 @@
 
 Every graspq command and ``common.client.Client`` resolve their Zenoh settings here, the same
 way: a flag (or keyword argument), then the environment (``GRASPQ_CONNECT``, ``GRASPQ_LISTEN``,
-``GRASPQ_MODE``, ``GRASPQ_ZENOH_CONFIG``, ``GRASPQ_RECONNECT``), then the ``--zenoh-config``
+``GRASPQ_MODE``, ``GRASPQ_ZENOH_CONFIG``, ``GRASPQ_RECONNECT``, ``GRASPQ_STREAMS``), then the ``--zenoh-config``
 file, then the defaults below. Whatever else the file sets (access control, authentication,
 TLS, timeouts) is kept as written.
 """
@@ -37,6 +37,12 @@ MODES = ("client", "peer", "router")
 #: 0.5 s costs nothing on a lab network.
 DEFAULT_RECONNECT = 0.5
 RECONNECT_FIRST = 0.1
+#: how the high-rate streams (joints, forces, pose, metrics) travel: "tcp", on the one reliable
+#: link; or "udp", best effort on a second, UDP link to the same host and port beside the TCP one,
+#: which keeps everything else (commands, queries, declarations). Over a lossy link a lost TCP
+#: segment holds every later sample until it is retransmitted; a lost UDP datagram is one lost
+#: sample (docs/network.md).
+STREAMS = ("tcp", "udp")
 
 
 class SessionError(LinkError, ConnectionError):
@@ -57,6 +63,7 @@ class ZenohOptions:
     listen: list[str] = field(default_factory=list)
     config_file: str | None = None
     reconnect: float | None = None
+    streams: str = "tcp"
 
     def endpoints(self) -> list[str]:
         """Connect endpoints, defaulting to the local router for a client."""
@@ -115,6 +122,7 @@ def resolve(
     listen: list[str] | None = None,
     config_file: str | None = None,
     reconnect: float | None = None,
+    streams: str | None = None,
     default_mode: str = "client",
     router: bool = False,
     env: Mapping[str, str] | None = None,
@@ -157,7 +165,19 @@ def resolve(
             raise ValueError(f"GRASPQ_RECONNECT: {env['GRASPQ_RECONNECT']!r} is not a number of seconds") from None
     if reconnect is not None and not 0.01 <= reconnect <= 60:
         raise ValueError(f"--reconnect: {reconnect!r} s is outside 0.01-60 s")
-    return ZenohOptions(mode=mode, connect=connect, listen=listen, config_file=config_file, reconnect=reconnect)
+    streams = streams or env.get("GRASPQ_STREAMS") or "tcp"
+    if streams not in STREAMS:
+        raise ValueError(f"--streams: {streams!r} is not one of {', '.join(STREAMS)}")
+    if streams == "udp":
+        for endpoint in [*connect, *listen]:
+            if not endpoint.startswith(("tcp/", "udp/")):
+                raise ValueError(
+                    f"--streams udp: {endpoint!r} is not a tcp/ endpoint; the streams' UDP link would not be"
+                    " encrypted as a tls/ or quic/ link is (use --streams tcp there)"
+                )
+    return ZenohOptions(
+        mode=mode, connect=connect, listen=listen, config_file=config_file, reconnect=reconnect, streams=streams
+    )
 
 
 def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
@@ -184,6 +204,13 @@ def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
         help=f"longest wait between attempts to reach a lost router, s (GRASPQ_RECONNECT; "
         f"default: the --zenoh-config file's connect/retry, else {DEFAULT_RECONNECT:g})",
     )
+    group.add_argument(
+        "--streams",
+        choices=STREAMS,
+        help="how joints, forces, pose and metrics travel: tcp (one reliable link) or udp (best effort on a"
+        " second, UDP link beside each tcp/ one, for lossy networks; the router needs it too)"
+        " (GRASPQ_STREAMS; default tcp)",
+    )
 
 
 def zenoh_options(args: argparse.Namespace, default_mode: str = "client", router: bool = False) -> ZenohOptions:
@@ -194,6 +221,7 @@ def zenoh_options(args: argparse.Namespace, default_mode: str = "client", router
         listen=getattr(args, "listen", None),
         config_file=getattr(args, "zenoh_config", None),
         reconnect=getattr(args, "reconnect", None),
+        streams=getattr(args, "streams", None),
         default_mode=default_mode,
         router=router,
     )
@@ -207,11 +235,17 @@ def make_config(options: ZenohOptions) -> zenoh.Config:
     """
     config = load_zenoh_file(options.config_file) if options.config_file else zenoh.Config()
     config.insert_json5("mode", json.dumps(options.mode))
-    endpoints = options.endpoints()
+    endpoints: list[Any] = list(options.endpoints())
+    listen = list(options.listen)
+    if options.streams == "udp":
+        endpoints = [_with_udp_link(e) for e in endpoints]
+        listen += [_udp_twin(e) for e in listen if e.startswith("tcp/")]
+        # zenoh admits one link per session unless told otherwise, on both sides
+        config.insert_json5("transport/unicast/max_links", json.dumps(max(2, _links(config))))
     if endpoints:
         config.insert_json5("connect/endpoints", json.dumps(endpoints))
-    if options.listen:
-        config.insert_json5("listen/endpoints", json.dumps(options.listen))
+    if listen:
+        config.insert_json5("listen/endpoints", json.dumps(listen))
     period = options.reconnect
     if period is None and (options.config_file is None or _file_value(config, "connect/retry") is None):
         period = DEFAULT_RECONNECT
@@ -227,6 +261,26 @@ def make_config(options: ZenohOptions) -> zenoh.Config:
     # broadcast: multicast scouting is off in every graspq configuration.
     config.insert_json5("scouting/multicast/enabled", "false")
     return config
+
+
+def _udp_twin(endpoint: str) -> str:
+    """``udp/HOST:PORT?rel=0`` beside ``tcp/HOST:PORT[?metadata][#config]``: best-effort traffic
+    only (TCP's socket options do not apply to it)."""
+    locator = endpoint.partition("#")[0].removeprefix("tcp/")
+    return f"udp/{locator}{';' if '?' in locator else '?'}rel=0"
+
+
+def _with_udp_link(endpoint: str) -> str | dict[str, Any]:
+    """A tcp/ connect endpoint as two links to the same router: it and its UDP twin. "allOf" is
+    how a client (which keeps one router) asks for more than one link to it."""
+    if not endpoint.startswith("tcp/"):
+        return endpoint
+    return {"strategy": "allOf", "locators": [endpoint, _udp_twin(endpoint)]}
+
+
+def _links(config: zenoh.Config) -> int:
+    value = json.loads(config.get_json("transport/unicast/max_links"))
+    return int(value) if isinstance(value, int) else 1
 
 
 def open_session(

@@ -104,8 +104,9 @@ class Lab(Closeable):
     delay_ms: float = 0.0
     loss_pct: float = 0.0
     tag: str = field(default_factory=lambda: f"{os.getpid() % 100000}")
-    #: Zenoh link protocol between the hosts and the router: "tcp", or "udp" (Zenoh's unicast UDP
-    #: link: what is lost stays lost, nothing waits for a retransmission)
+    #: Zenoh link protocol between the hosts and the router: "tcp", "udp" (Zenoh's unicast UDP
+    #: link: what is lost stays lost, nothing waits for a retransmission), or "tcp+udp" (graspq's
+    #: ``--streams udp``: the streams best effort on a UDP link beside each TCP one)
     transport: str = "tcp"
     #: environment of every process (e.g. GRASPQ_STATE_DIR, so run-time state stays out of $HOME)
     env: dict[str, str] = field(default_factory=dict)
@@ -115,6 +116,8 @@ class Lab(Closeable):
     _made: list[str] = field(default_factory=list)
 
     def __enter__(self) -> Lab:
+        if self.transport == "tcp+udp":
+            self.env = {**self.env, "GRASPQ_STREAMS": "udp"}
         try:
             self._build()
         except BaseException:
@@ -194,7 +197,7 @@ class Lab(Closeable):
         (``--no-auth``) unless ``extra`` names credentials (``--secrets DIR --rig RIG``)."""
         if "--secrets" not in extra and HAS_SECURITY:
             extra = ("--no-auth", *extra)
-        t = self.transport
+        t = self.transport.partition("+")[0]  # tcp+udp: GRASPQ_STREAMS adds the UDP listeners
         listen = [f"{t}/127.0.0.1:{ROUTER_PORT}"]
         listen += [f"{t}/{h.router_addr}:{ROUTER_PORT}" for h in self.by_name.values()]
         args = ["-m", "common.router"]
@@ -202,28 +205,33 @@ class Lab(Closeable):
             args += ["--listen", endpoint]
         router = self.run("router", *args, *extra)
         self.wait_port("router", "127.0.0.1", ROUTER_PORT, router)
-        if self.delay_ms > 0:  # one proxy process for every link
-            args = ["-m", "tests.netproxy", "--delay-ms", str(self.delay_ms)]
-            args += ["--udp"] if self.transport == "udp" else []
-            for h in self.by_name.values():
-                args += ["--listen", f"{h.router_addr}:{PROXY_PORT}", "--to", f"127.0.0.1:{ROUTER_PORT}"]
-            proxy = self.run("router", *args)
-            for h in self.by_name.values():
-                self.wait_port("router", h.router_addr, PROXY_PORT, proxy)
+        if self.delay_ms > 0:  # one proxy process for every link, per protocol
+            for udp in {"tcp": (False,), "udp": (True,), "tcp+udp": (False, True)}[self.transport]:
+                args = ["-m", "tests.netproxy", "--delay-ms", str(self.delay_ms)]
+                args += ["--udp"] if udp else []
+                for h in self.by_name.values():
+                    args += ["--listen", f"{h.router_addr}:{PROXY_PORT}", "--to", f"127.0.0.1:{ROUTER_PORT}"]
+                proxy = self.run("router", *args)
+                for h in self.by_name.values():
+                    self.wait_port("router", h.router_addr, PROXY_PORT, proxy, udp=udp)
         return router
 
     def endpoint(self, host: str) -> str:
         """The router's endpoint as seen from ``host`` (through the proxy when there is delay)."""
         h = self.by_name[host]
-        return f"{self.transport}/{h.router_addr}:{PROXY_PORT if self.delay_ms > 0 else ROUTER_PORT}"
+        protocol = self.transport.partition("+")[0]
+        return f"{protocol}/{h.router_addr}:{PROXY_PORT if self.delay_ms > 0 else ROUTER_PORT}"
 
-    def wait_port(self, where: str, addr: str, port: int, proc: NsProc, timeout: float = 20.0) -> None:
+    def wait_port(
+        self, where: str, addr: str, port: int, proc: NsProc, timeout: float = 20.0, udp: bool | None = None
+    ) -> None:
         ns = self.router_ns if where == "router" else self.by_name[where].ns
+        udp = self.transport == "udp" if udp is None else udp
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if not proc.alive():
                 raise RuntimeError(f"{' '.join(proc.args)} exited: {proc.output()[-2000:]}")
-            if self.transport == "udp":  # nothing to connect to: ask the kernel (iproute2's ss)
+            if udp:  # nothing to connect to: ask the kernel (iproute2's ss)
                 if sh("ss", "-Hlun", f"src {addr}:{port}", ns=ns).strip():
                     return
             elif _connects(ns, addr, port):
@@ -359,7 +367,7 @@ def collect(
     import zenoh
 
     from common.messages import unpack_map
-    from common.session import ZenohOptions, open_session
+    from common.session import open_session, resolve
 
     lock = threading.Lock()
     rows: list[tuple[float, float, float]] = []
@@ -376,7 +384,7 @@ def collect(
         with lock:
             rows.append((now, stamp, published))
 
-    options = ZenohOptions(mode="client", connect=[endpoint], config_file=config)
+    options = resolve(mode="client", connect=[endpoint], config_file=config)  # and GRASPQ_STREAMS
     with open_session(options, retry=True) as session:
         session.declare_subscriber(f"graspq/{rig}/quality/metrics", on_metrics)
         started = time.monotonic()
@@ -417,7 +425,8 @@ def _status(session: object, rig: str) -> dict[str, object]:
     for reply in session.get(f"graspq/{rig}/quality/status", timeout=5.0):  # type: ignore[attr-defined]
         if reply.ok is not None:
             status = unpack_map(reply.ok.payload.to_bytes())
-            return {"state": status.get("state"), "dropped": status.get("counters", {}).get("dropped", {})}
+            dropped = status.get("counters", {}).get("dropped", {})
+            return {"state": status.get("state"), "detail": status.get("detail"), "dropped": dropped}
     return {}
 
 

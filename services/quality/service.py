@@ -21,6 +21,7 @@ from common.sync import LateRun, PoseBuffer, StampBounds, StreamBuffer
 from services.quality.core.contacts import Contact, ContactModel, contacts, refusals
 from services.quality.core.uncertainty import Decimated, Grasp, with_lower_bounds
 from services.quality.history import MetricsRing, parse_history_parameters
+from services.quality.pace import Pace
 from services.quality.params import QualityParams, Unservable
 from services.quality.score import score
 from services.quality.state import load_params, save_params
@@ -122,6 +123,7 @@ class QualityPipeline:
         self._failing_since: float | None = None  # monotonic time of the first of the failing sets
         self._failures = 0
         self._slow = 0.0  # s: a running mean of the recent sets' compute time
+        self.pace = Pace(config.max_rate)  # the live metrics against the rate their forces allow
         self.params_source = "config"
         self._params_lock = threading.Lock()  # a put and a query may change the params together
         self._ages: dict[str, float | None] = dict.fromkeys(STREAMS)
@@ -226,6 +228,7 @@ class QualityPipeline:
         self.hand_pose_in(sample.payload.to_bytes())
 
     def on_forces(self, sample: zenoh.Sample) -> None:
+        self.pace.forces(time.monotonic())
         self.forces_in(sample.payload.to_bytes())
 
     # the payloads themselves: a live sample's or a recorded one's (``graspq rescore``)
@@ -568,7 +571,7 @@ class QualityPipeline:
         """Score sets on a worker thread until the service stops; this thread watches for silent
         streams. One worker: a second one was slower on a 2-core machine that also runs the
         publishers and the router (docs/performance.md)."""
-        self._metrics_pub = self.svc.publisher(self.svc.keys.metrics)
+        self._metrics_pub = self.svc.publisher(self.svc.keys.metrics, stream=True)
         self._worker = threading.Thread(target=self._work, name="quality-worker", daemon=True)
         self._worker.start()
         self.band.start(self.svc.stop)
@@ -619,14 +622,20 @@ class QualityPipeline:
 
     def _served(self, metrics: dict[str, Any]) -> None:
         """State after a published set: running (saying which streams were held), or degraded when
-        the sets take so long that ``max_rate`` is far from being kept."""
+        the sets take so long that ``max_rate`` is far from being kept, or when the metrics fall
+        short of the rate their forces allow (:class:`Pace`: late, bursty forces)."""
         self._failing_since = None
         self._slow = 0.8 * self._slow + 0.2 * metrics["compute_time"]
         interval = 1.0 / self.config.max_rate
+        now = time.monotonic()
+        self.pace.metric(now, metrics["age"]["set"])
         notes = [f"holding {name} {metrics['age'][name]:.3f} s (late stream)" for name in metrics["held"]]
+        short = self.pace.short(now)
         if self._slow > max(2.0 * interval, 0.05):
             rate = f"a set takes {self._slow:.2f} s, so metrics come at most {1.0 / self._slow:.2g} Hz"
             self.svc.set_state("degraded", f"{rate} of max_rate {self.config.max_rate:g} Hz")
+        elif short is not None:
+            self.svc.set_state("degraded", short)
         else:
             self.svc.set_state("running", ", ".join(notes))
 
