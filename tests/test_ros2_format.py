@@ -15,6 +15,8 @@ from typing import Any
 import numpy as np
 import pytest
 import xxhash
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from mcap.records import Schema
 from mcap_ros2.decoder import DecoderFactory
 
@@ -283,3 +285,15 @@ def test_joint_state_in_by_name_and_refused_when_incomplete() -> None:
     msg.position = msg.position[:-1]
     with pytest.raises(ValueError, match="missing"):
         codec.joints_from(codec.serialize(msg, codec.JOINT_STATE))
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    frame=st.text(st.characters(min_codepoint=48, max_codepoint=122), min_size=1, max_size=40),
+    stamp=st.floats(0.0, 2.0**31 - 1.0),  # builtin_interfaces/Time.sec is an int32
+    force=st.lists(st.floats(allow_nan=False, allow_infinity=False, width=64), min_size=3, max_size=3),
+)
+def test_the_wrench_template_writes_the_typestores_bytes(frame: str, stamp: float, force: list[float]) -> None:
+    """The bridge's fast WrenchStamped (the typestore's bytes with the stamp and force patched in)
+    is byte for byte what the typestore writes for the same message."""
+    assert codec.WrenchTemplate(frame)(stamp, force) == codec.wrench_stamped(stamp, frame, force)

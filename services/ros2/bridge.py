@@ -242,6 +242,7 @@ class Outbound:
         self.frames = frames
         self.joints = node.publisher(join(ns, "hand", "joints"), codec.JOINT_STATE)
         self.wrench = {f: node.publisher(join(ns, "tactile", f, "wrench"), codec.WRENCH_STAMPED) for f in FINGERS}
+        self._wrench_of = {f: codec.WrenchTemplate(frames.sensors[f]) for f in FINGERS}
         self.pose = node.publisher(join(ns, "tracker", "pose"), codec.POSE_STAMPED)
         self.metrics = node.publisher(join(ns, "quality", "metrics"), codec.GRASP_QUALITY)
         self.tf = node.publisher("/tf", codec.TF_MESSAGE)
@@ -290,8 +291,8 @@ class Outbound:
             return
         self.service.counters.inc("received")
         for finger, force in msg.fingers.items():
-            self.wrench[finger].put(codec.wrench_stamped(msg.stamp, self.frames.sensors[finger], force))
-            self.service.counters.inc("published")
+            self.wrench[finger].put(self._wrench_of[finger](msg.stamp, force))
+        self.service.counters.inc("published", len(msg.fingers))
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
         msg = self._decode(Pose, sample, "pose")

@@ -6,6 +6,7 @@ come from the same typestore. No I/O here: bytes in, bytes out.
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -79,11 +80,16 @@ def deserialize(payload: bytes, typename: str) -> Any:
 # time -----------------------------------------------------------------------------------
 def ros_time(stamp: float) -> Any:
     """graspq's float seconds as builtin_interfaces/Time (sec, nanosec)."""
+    sec, nanosec = _sec_nanosec(stamp)
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def _sec_nanosec(stamp: float) -> tuple[int, int]:
     sec = math.floor(stamp)
     nanosec = round((stamp - sec) * 1e9)
     if nanosec >= 1_000_000_000:
         sec, nanosec = sec + 1, nanosec - 1_000_000_000
-    return Time(sec=int(sec), nanosec=int(nanosec))
+    return int(sec), int(nanosec)
 
 
 def seconds(time: Any) -> float:
@@ -109,8 +115,51 @@ def joint_state(joints: Joints, names: Sequence[str] = ALLEGRO_JOINTS) -> bytes:
 
 def wrench_stamped(stamp: float, frame_id: str, force: Sequence[float]) -> bytes:
     """geometry_msgs/WrenchStamped of one 3-axis fingertip sensor; torque 0: the sensor measures none."""
+    return _wrench_stamped(ros_time(stamp), frame_id, force)
+
+
+def _wrench_stamped(time: Any, frame_id: str, force: Sequence[float]) -> bytes:
     wrench = _Wrench(force=Vector3(x=float(force[0]), y=float(force[1]), z=float(force[2])), torque=_ZERO3)
-    return serialize(_T[WRENCH_STAMPED](header=header(stamp, frame_id), wrench=wrench), WRENCH_STAMPED)
+    stamped = _T[WRENCH_STAMPED](header=Header(stamp=time, frame_id=frame_id), wrench=wrench)
+    return serialize(stamped, WRENCH_STAMPED)
+
+
+STAMP, FORCE = struct.Struct("<iI"), struct.Struct("<3d")  # builtin_interfaces/Time; a Vector3
+
+
+class WrenchTemplate:
+    """``wrench_stamped`` for one frame_id at a fraction of its cost: the typestore serialises the
+    message once, and each call copies those bytes and writes the stamp and the force where the
+    typestore put them (found by serialising marker values, and checked by reading a patched copy
+    back). 4,000 WrenchStamped a second are the bridge's hottest path (docs/ros2.md)."""
+
+    _STAMP, _FORCE = (0x1234567, 0x2345678), (1.25, -2.5, 3.75)
+
+    def __init__(self, frame_id: str) -> None:
+        self.frame_id = frame_id
+        marked = _wrench_stamped(Time(sec=self._STAMP[0], nanosec=self._STAMP[1]), frame_id, self._FORCE)
+        self._bytes = marked
+        self._stamp_at = _offset(marked, STAMP.pack(*self._STAMP))
+        self._force_at = _offset(marked, FORCE.pack(*self._FORCE))
+        probe = (12.5, (0.5, -0.25, 2.0))
+        back = deserialize(self(*probe), WRENCH_STAMPED)
+        force = back.wrench.force
+        if (back.header.frame_id, seconds(back.header.stamp), (force.x, force.y, force.z)) != (frame_id, *probe):
+            raise ValueError(f"WrenchStamped of {frame_id!r}: the typestore's layout was not understood")
+
+    def __call__(self, stamp: float, force: Sequence[float]) -> bytes:
+        out = bytearray(self._bytes)
+        STAMP.pack_into(out, self._stamp_at, *_sec_nanosec(stamp))
+        FORCE.pack_into(out, self._force_at, float(force[0]), float(force[1]), float(force[2]))
+        return bytes(out)
+
+
+def _offset(data: bytes, marker: bytes) -> int:
+    """Where ``marker`` stands in ``data``, found exactly once."""
+    at = data.find(marker)
+    if at < 0 or data.find(marker, at + 1) >= 0:
+        raise ValueError("WrenchStamped: a marker value was not found exactly once")
+    return at
 
 
 def _quaternion_wxyz(q: Sequence[float]) -> Any:
