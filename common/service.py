@@ -21,7 +21,7 @@ import zenoh
 from common.keys import Keys
 from common.lifecycle import Closeable, Drops
 from common.messages import ENCODING, VERSION, Message, pack
-from common.session import ZenohOptions, add_zenoh_args, open_session, zenoh_options
+from common.session import ZenohOptions, add_zenoh_args, has_udp_link, open_session, zenoh_options
 from common.settings import rig_name
 
 log = logging.getLogger(__name__)
@@ -282,6 +282,9 @@ class Service(Closeable):
                 "device": dict(self._device),
             }
         out["counters"] = self.counters.snapshot()
+        if self.config.zenoh.streams == "udp" and self._session is not None:
+            # where the streams travel now: "udp", or "tcp" when the UDP link did not open (or was lost)
+            out["stream_link"] = "udp" if has_udp_link(self._session) else "tcp"
         for name, provider in self._extra.items():
             out[name] = provider()
         return out

@@ -43,6 +43,10 @@ RECONNECT_FIRST = 0.1
 #: segment holds every later sample until it is retransmitted; a lost UDP datagram is one lost
 #: sample (docs/network.md).
 STREAMS = ("tcp", "udp")
+#: with ``--streams udp``: how long a new session may take to show its UDP link, how many times
+#: it is opened for one, and how long Zenoh waits for a link's handshake (its default, 10 s, is
+#: what each try of a lost UDP handshake costs)
+STREAM_LINK_WAIT, STREAM_LINK_TRIES, STREAM_OPEN_TIMEOUT_MS = 1.0, 3, 4000
 
 
 class SessionError(LinkError, ConnectionError):
@@ -242,6 +246,7 @@ def make_config(options: ZenohOptions) -> zenoh.Config:
         listen += [_udp_twin(e) for e in listen if e.startswith("tcp/")]
         # zenoh admits one link per session unless told otherwise, on both sides
         config.insert_json5("transport/unicast/max_links", json.dumps(max(2, _links(config))))
+        config.insert_json5("transport/unicast/open_timeout", json.dumps(STREAM_OPEN_TIMEOUT_MS))
     if endpoints:
         config.insert_json5("connect/endpoints", json.dumps(endpoints))
     if listen:
@@ -283,6 +288,38 @@ def _links(config: zenoh.Config) -> int:
     return int(value) if isinstance(value, int) else 1
 
 
+def has_udp_link(session: zenoh.Session) -> bool:
+    """Whether the session has a UDP link (``--streams udp``'s, for the streams)."""
+    return any(str(link.src).startswith("udp/") for link in session.info.links())
+
+
+def _with_stream_link(options: ZenohOptions, session: zenoh.Session) -> zenoh.Session:
+    """With ``--streams udp``, a session whose UDP link did not open is opened again: Zenoh opens
+    the links of an "allOf" group best effort and never retries a missing one, and a UDP
+    handshake is lost with any of its datagrams (one in five on a link that loses 5 %). After
+    ``STREAM_LINK_TRIES`` the session is kept on TCP alone, and the streams travel there."""
+    if options.streams != "udp" or not any(e.startswith("tcp/") for e in options.endpoints()):
+        return session
+    for attempt in range(1, STREAM_LINK_TRIES + 1):
+        deadline = time.monotonic() + STREAM_LINK_WAIT
+        while not has_udp_link(session) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        if has_udp_link(session):
+            return session
+        if attempt == STREAM_LINK_TRIES:
+            break
+        log.info("zenoh: no UDP link for the streams yet (try %d of %d); opening again", attempt, STREAM_LINK_TRIES)
+        session.close()
+        session = zenoh.open(make_config(options))
+    log.warning(
+        "zenoh: --streams udp, but no UDP link to %s after %d tries; the streams travel on TCP"
+        " (is the router run with --streams udp, and UDP open to its port?)",
+        ", ".join(options.endpoints()),
+        STREAM_LINK_TRIES,
+    )
+    return session
+
+
 def open_session(
     options: ZenohOptions,
     stop: threading.Event | None = None,
@@ -294,7 +331,7 @@ def open_session(
     make_config(options)  # a bad config file is a ValueError here, never a retry loop
     while True:
         try:
-            return zenoh.open(make_config(options))
+            return _with_stream_link(options, zenoh.open(make_config(options)))
         except zenoh.ZError as exc:
             if not retry:
                 reason = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc)).strip()

@@ -10,11 +10,11 @@ from typing import Any
 
 import pytest
 
-from common.session import make_config, resolve
+from common.session import STREAM_OPEN_TIMEOUT_MS, make_config, resolve
 from tests.helpers import Proc
 from tests.netlab import Lab, missing_tools, sh
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = pytest.mark.timeout(240)
 
 #: two sessions over the router: a service's stream and command publishers, and a subscriber;
 #: 50 of each per phase, the counts printed after each; the second phase waits for a file
@@ -41,7 +41,7 @@ with Service("probe", ServiceConfig(rig="streams", zenoh=options)) as svc, open_
             command.put(b"c")
             time.sleep(0.01)
         time.sleep(1.0)
-        print(json.dumps(got), flush=True)
+        print(json.dumps({**got, "stream_link": svc.status().get("stream_link")}), flush=True)
 """
 
 
@@ -57,11 +57,13 @@ def test_udp_streams_add_a_udp_twin_to_each_tcp_endpoint() -> None:
         {"strategy": "allOf", "locators": ["tcp/[::1]:7448?prio=1-7", "udp/[::1]:7448?prio=1-7;rel=0"]},
     ]
     assert get(config, "transport/unicast/max_links") == 2
+    assert get(config, "transport/unicast/open_timeout") == STREAM_OPEN_TIMEOUT_MS  # each try of a lost handshake
     router = make_config(resolve(router=True, env={"GRASPQ_STREAMS": "udp"}))
     assert get(router, "listen/endpoints") == ["tcp/127.0.0.1:7447", "udp/127.0.0.1:7447?rel=0"]
     plain = make_config(resolve(connect=["tcp/10.1.2.3:7447"], env={}))
     assert get(plain, "connect/endpoints") == ["tcp/10.1.2.3:7447"]
     assert get(plain, "transport/unicast/max_links") == 1
+    assert get(plain, "transport/unicast/open_timeout") == 10000  # Zenoh's own
 
 
 @pytest.mark.parametrize(
@@ -78,7 +80,7 @@ def test_bad_streams_settings_are_one_sentence(kwargs: dict[str, Any], env: dict
 
 
 def counts(proc: Proc) -> dict[str, int]:
-    line = proc.readline(timeout=60)
+    line = proc.readline(timeout=120)
     assert line.startswith("{"), proc.output()[-2000:]
     return dict(json.loads(line))
 
@@ -109,8 +111,11 @@ def test_streams_travel_on_the_udp_link_and_commands_on_the_tcp_one(tmp_path: Pa
     every = {"stream": 50, "command": 50}
     with Lab(["host"], transport="tcp+udp") as lab:
         lab.start_router()
-        assert probe(lab, tmp_path, lambda: drop_udp(lab.router_ns)) == (every, {"stream": 0, "command": 50})
-        assert probe(lab, tmp_path, lambda: None) == (every, every)
+        on_udp, lost = {**every, "stream_link": "udp"}, {"stream": 0, "command": 50, "stream_link": "udp"}
+        assert probe(lab, tmp_path, lambda: drop_udp(lab.router_ns)) == (on_udp, lost)
+        on_tcp = {**every, "stream_link": "tcp"}  # opened three times for a UDP link, then kept on TCP
+        assert probe(lab, tmp_path, lambda: None) == (on_tcp, on_tcp)
     with Lab(["host"]) as lab:
         lab.start_router()
-        assert probe(lab, tmp_path, lambda: drop_udp(lab.router_ns)) == (every, every)
+        plain = {**every, "stream_link": None}  # the default says nothing of a UDP link
+        assert probe(lab, tmp_path, lambda: drop_udp(lab.router_ns)) == (plain, plain)
