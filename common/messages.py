@@ -343,6 +343,10 @@ def _contacts(value: Any) -> None:
         vector(required_in(contact, "force", where), f"{where}.force", 3)
         if contact.get("angle") is not None:
             number(contact["angle"], f"{where}.angle")
+        if contact.get("normal") is not None:  # with the object's shape (docs/quality.md)
+            vector(contact["normal"], f"{where}.normal", 3)
+        if contact.get("slipping") is not None and not isinstance(contact["slipping"], bool):
+            raise MessageError(f"{where}.slipping: expected true or false")
 
 
 def _fingers(value: Any) -> None:
@@ -434,6 +438,8 @@ class Metrics(Message):
             _refused(data["refused"])
         for name in ("overload", "params"):
             optional_map(data.get(name), name)
+        if data.get("shape") is not None and not isinstance(data["shape"], str):
+            raise MessageError("shape: expected the shape's kind or null")
         if "age" in data:
             _numbers_map(data["age"], "age")
         held = data.get("held")

@@ -20,6 +20,14 @@ uncertainty:
   samples: 59                  # perturbed grasps a block (59: the minimum is a 95 % lower bound on the 5 % quantile)
   window: 1.0                  # s the same perturbations are reused (the band does not flicker)
   enabled: true
+# The object's shape in its receiver frame (docs/quality.md, "Contacts refined by the object's shape"):
+# null keeps the paper's estimate (the contact where the force leaves the dome, the cone about the force).
+# With a shape each contact is the surface point nearest the dome centre and the cone is about the surface
+# normal there. A primitive, {kind: box|cylinder|sphere, size: [...] (full sizes, m; cylinder: radius,
+# height along z; sphere: radius), origin: [x, y, z] (m), quat: [qw, qx, qy, qz] (optional)}, or a mesh,
+# {kind: mesh, file: PATH (STL, OBJ, PLY, ... in metres, at most 2,000 faces), origin: ..., quat: ...}.
+# Changeable at run time: quality/params {"shape": {...}} or {"shape": null}.
+shape: null
 max_age: 0.05      # s: joints and pose this close to the force stamp are fresh
 max_hold: 0.15     # s: a late stream's newest sample is held this long (listed in the metrics' `held`), then it is stale
 max_future: 0.5    # s a stamp may be ahead of this machine's clock (else dropped as future_<stream>)

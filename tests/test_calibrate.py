@@ -19,8 +19,8 @@ from scipy.spatial.transform import Rotation
 from common.geometry import transform
 from common.kinematics import LOWER, UPPER, HandModel, SensorMount, adapter_mounts, default_mounts
 from common.messages import FINGERS
+from common.shapes import Shape
 from services.calibrate import fit
-from services.world.geometry import Shape
 from services.world.physics import ContactWorld
 from services.world.rig import NICE
 from services.world.scenario import PROBE_RADIUS, SceneObject

@@ -88,6 +88,17 @@ def test_contacts_are_points_force_arrows_and_friction_pyramids_in_the_object_fr
     assert angles == pytest.approx(np.arctan(0.4), abs=1e-6)  # each edge at the friction angle from the force
 
 
+def test_with_the_objects_shape_the_pyramid_is_about_the_surface_normal() -> None:
+    normal, force = np.array([0.0, 0.0, -1.0]), [0.3, -0.2, -1.5]
+    contact = {"finger": "index", "position": [0.0, 0.0, 0.02], "force": force, "angle": 0.1, "normal": normal.tolist()}
+    metrics = {"stamp": 3.0, "params": {"mu": 0.5, "edges": 6}, "contacts": [contact], "shape": "box"}
+    index = {e["id"]: e for e in decoded(scene.contacts_scene(metrics), SceneUpdate)["entities"]}["contact/index"]
+    points = np.array([[p.get(a, 0.0) for a in "xyz"] for p in index["lines"][0]["points"]]).reshape(-1, 2, 3)
+    edges = points[:, 1] - points[:, 0]
+    angles = np.arccos(edges @ normal / np.linalg.norm(edges, axis=1))
+    assert angles == pytest.approx(np.arctan(0.5), abs=1e-6)
+
+
 def publish(session: zenoh.Session, stamp: float, seq: int) -> None:
     enc = zenoh.Encoding(ENCODING)
     q = [0.2] * 16

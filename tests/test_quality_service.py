@@ -494,7 +494,7 @@ def test_params_that_cannot_be_served_are_refused(router: str, quality: Proc) ->
 
         status = wait_for(refused, timeout=10)
         params = {k: v for k, v in c.params().items() if k != "uncertainty"}
-        assert params == {"mu": MU, "edges": 6, "rho": 1.0, "measures": []}
+        assert params == {"mu": MU, "edges": 6, "rho": 1.0, "measures": [], "shape": None}
     assert status["params"]["measures"] == [] and status["state"] != "error"
 
 
@@ -539,20 +539,25 @@ def params_when_up(c: Client) -> dict[str, Any]:
     return dict(wait_for(answered, timeout=20))
 
 
+SHAPE = {"kind": "box", "size": [0.045, 0.04, 0.03], "origin": [0.0, 0.0, -0.015]}
+
+
 @pytest.mark.timeout(240)
 def test_run_time_params_survive_a_restart(router: str, tmp_path: Path) -> None:
     state = tmp_path / "state" / "quality.json"
     with run_quality(router, tmp_path) as proc:
         with Client(RIG, [router]) as c:
             params_when_up(c)
-            assert c.params(mu=0.3, edges=8)["mu"] == 0.3
+            assert c.params(mu=0.3, edges=8, shape=SHAPE)["mu"] == 0.3
+            with pytest.raises(QueryError, match=r"params: shape\.size: a box needs 3 positive numbers"):
+                c.params(shape={**SHAPE, "size": [0.04, 0.03]})  # refused, the service keeps the last
         assert proc.stop() == 0, proc.output()
     saved = json.loads(state.read_text())
     assert saved["params"]["mu"] == 0.3 and saved["params"]["edges"] == 8
     assert [p.name for p in state.parent.iterdir()] == [state.name]  # no temporary file left
     with run_quality(router, tmp_path) as proc, Client(RIG, [router]) as c:
         params = {k: v for k, v in params_when_up(c).items() if k != "uncertainty"}
-        assert params == {"mu": 0.3, "edges": 8, "rho": 1.0, "measures": []}
+        assert params == {"mu": 0.3, "edges": 8, "rho": 1.0, "measures": [], "shape": SHAPE}
         assert c.status("quality")["params_source"] == f"state file {state}"
         assert "resumed the run-time params" in proc.output()
     state.write_text("{not json")  # a file this service did not write: named, and the config's used

@@ -61,6 +61,28 @@ def test_short_run_agrees_with_ground_truth(tmp_path: Path) -> None:
     assert ptys() <= before
 
 
+def test_shapes_put_the_contacts_on_the_surface_and_agree_with_the_truth(tmp_path: Path) -> None:
+    """``--shapes``: the operator gives the quality service the object's shape, every metrics
+    contact then carries its normal and slipping flag, and the truth is scored the same way (cones
+    about the true normals), so the two agree far closer than the dome estimate's 15 %."""
+    rig = f"ups{os.getpid()}"
+    args = ["-m", "services.world.up", "--headless", "--grasps", "VIII", "--duration", "0.6", "--shapes"]
+    args += ["--rig", rig, "--port", str(free_port()), "--out", str(tmp_path)]
+    with Proc(*args) as up:
+        code = up.popen.wait(150)
+        stdout = up.popen.stdout.read().decode() if up.popen.stdout else ""
+    assert code == EXIT_OK, stdout + up.output()
+    assert "contacts refined by the objects' shapes" in stdout
+    (row,) = json.loads((tmp_path / "results.json").read_text())
+    assert row["valid"] and row["shapes"] is True, row
+    assert row["slipping"] is not None  # every contact of the hold's metrics had a normal and a slipping flag
+    assert row["truth.force_closure"] == 1.0 and row["force_closure"] >= 0.9
+    measured, truth = row["unit.q_lrw"]["mean"], row["truth.unit.q_lrw"]["mean"]
+    assert measured == pytest.approx(truth, rel=0.05)
+    assert "shapes" in (tmp_path / "results.csv").read_text().splitlines()[0]
+    assert not leftovers(rig)
+
+
 def test_ctrl_c_stops_everything_and_prints_what_was_measured(tmp_path: Path) -> None:
     rig = f"upc{os.getpid()}"
     before = ptys()

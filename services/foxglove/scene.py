@@ -122,10 +122,10 @@ def _arrow(position: np.ndarray, force: np.ndarray) -> ArrowPrimitive | None:
     )
 
 
-def pyramid_edges(position: np.ndarray, force: np.ndarray, mu: float, edges: int) -> np.ndarray:
+def pyramid_edges(position: np.ndarray, axis: np.ndarray, mu: float, edges: int) -> np.ndarray:
     """(edges, 2, 3): segments from the contact along each friction pyramid edge (the pyramid
-    about the force's direction, as the quality core builds it), EDGE_M long."""
-    frames = pyramid_frames(force.reshape(1, 3))
+    about ``axis``, the force or the surface normal, as the quality core builds it), EDGE_M long."""
+    frames = pyramid_frames(axis.reshape(1, 3))
     directions = pyramid_forces(frames, mu, edges)[0]  # unit edges (edges, 3)
     ends = position + EDGE_M * directions
     return np.stack([np.broadcast_to(position, ends.shape), ends], axis=1)
@@ -149,7 +149,9 @@ def contacts_scene(metrics: Mapping[str, Any]) -> SceneUpdate:
             size = Vector3(x=POINT_M, y=POINT_M, z=POINT_M)
             spheres = [SpherePrimitive(pose=Pose(position=_vector(position)), size=size, color=CONTACT_COLOR)]
             arrow = _arrow(position, force)
-            points = [_point(p) for p in pyramid_edges(position, force, mu, edges).reshape(-1, 3)]
+            # with the object's shape the cone is about the surface normal (metrics' "normal")
+            axis = np.asarray(contact["normal"], dtype=np.float64) if contact.get("normal") is not None else force
+            points = [_point(p) for p in pyramid_edges(position, axis, mu, edges).reshape(-1, 3)]
             cone = LinePrimitive(type=LinePrimitiveLineType.LineList, thickness=0.001, points=points, color=CONE_COLOR)
             entity = SceneEntity(
                 timestamp=stamp,

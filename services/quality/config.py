@@ -38,7 +38,11 @@ def state_file_of(data: dict[str, Any], rig: str) -> Path | None:
 def build_config(data: dict[str, Any], common: dict[str, Any]) -> QualityConfig:
     """A QualityConfig from merged settings (file values overridden by flags)."""
     params = QualityParams().updated(
-        {k: data[k] for k in ("mu", "edges", "rho", "measures", "uncertainty") if k in data and data[k] is not None}
+        {
+            k: data[k]
+            for k in ("mu", "edges", "rho", "measures", "uncertainty", "shape")
+            if k in data and data[k] is not None
+        }
     )
     contact_data = data.get("contact", {}) or {}
     if not isinstance(contact_data, dict):

@@ -1,13 +1,15 @@
-"""Run-time quality parameters (mu, edges, rho, measures), validated the same way from every source."""
+"""Run-time quality parameters (mu, edges, rho, measures, the error model, the object's shape),
+validated the same way from every source."""
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 from common.errors import ConfigError
 from common.messages import FINGERS
+from common.shapes import Shape, shape_of
 from services.quality.core.evaluate import MAX_VOLUME_POINTS, MEASURES
 from services.quality.core.uncertainty import ErrorModel
 
@@ -24,26 +26,30 @@ class Unservable(ConfigError):
 @dataclass(frozen=True)
 class QualityParams:
     """Friction coefficient, pyramid edges, torque scale rho (1/m), extra measures and the error
-    model of the uncertainty band (``uncertainty``, services/quality/uncertainty.py)."""
+    model of the uncertainty band (``uncertainty``, services/quality/uncertainty.py) and the
+    object's shape in its receiver frame (``shape``: None for the paper's dome estimate;
+    docs/quality.md, "Contacts refined by the object's shape")."""
 
     mu: float = 0.5
     edges: int = 6
     rho: float = 1.0
     measures: tuple[str, ...] = field(default_factory=tuple)
     uncertainty: ErrorModel = field(default_factory=ErrorModel)
+    shape: Shape | None = None
 
     def to_map(self) -> dict[str, Any]:
-        out = asdict(self)
+        out = asdict(replace(self, shape=None))  # a mesh's triangles stay out of the map
         out["measures"] = list(self.measures)
+        out["shape"] = self.shape.to_map() if self.shape is not None else None
         return out
 
     def updated(self, changes: dict[str, Any]) -> QualityParams:
         """A copy with ``changes`` applied; ValueError names the bad field."""
         if not isinstance(changes, dict):
             raise ValueError('params: expected a map such as {"mu": 0.4}')
-        unknown = set(changes) - {"mu", "edges", "rho", "measures", "uncertainty"}
+        unknown = set(changes) - {"mu", "edges", "rho", "measures", "uncertainty", "shape"}
         if unknown:
-            known = "mu, edges, rho, measures, uncertainty"
+            known = "mu, edges, rho, measures, uncertainty, shape"
             raise ValueError(f"params: unknown field {sorted(unknown)[0]!r} (known: {known})")
         mu = changes.get("mu", self.mu)
         edges = changes.get("edges", self.edges)
@@ -60,7 +66,8 @@ class QualityParams:
         if not isinstance(measures, list | tuple) or any(m not in MEASURES for m in measures):
             raise ValueError(f"measures: expected a list from {MEASURES}, got {measures!r}")
         uncertainty = self.uncertainty.updated(changes.get("uncertainty", {}))  # a partial map changes those fields
-        return QualityParams(float(mu), int(edges), float(rho), tuple(measures), uncertainty)
+        shape = shape_of(changes["shape"]) if "shape" in changes else self.shape  # a whole shape, or null
+        return QualityParams(float(mu), int(edges), float(rho), tuple(measures), uncertainty, shape)
 
     def check_servable(self, max_rate: float, contacts: int = len(FINGERS)) -> None:
         """Unservable (naming the field) when these params would fail every set with ``contacts``

@@ -1,4 +1,7 @@
-"""Score a set of measured contacts with the quality core: both models, unit and measured cases."""
+"""Score a set of measured contacts with the quality core: both models, unit and measured cases.
+
+When the contacts carry the object's surface normals (a shape is set), the friction cones are about
+those normals and the forces give only the magnitudes (``evaluate``'s ``"axis": "normal"``)."""
 
 from __future__ import annotations
 
@@ -24,6 +27,10 @@ def grasp_of(contacts: Sequence[Contact], params: QualityParams, reference: Sequ
             {"position": [float(x) for x in c.position], "force": [float(x) for x in c.force]} for c in contacts
         ],
     }
+    if contacts and all(c.normal is not None for c in contacts):
+        grasp["axis"] = "normal"
+        for out, c in zip(grasp["contacts"], contacts, strict=True):
+            out["normal"] = [float(x) for x in c.normal]  # type: ignore[union-attr]
     if params.measures:
         grasp["measures"] = list(params.measures)
     return grasp
@@ -44,7 +51,7 @@ def score(contacts: Sequence[Contact], params: QualityParams, reference: Sequenc
     forces = np.array([c.force for c in contacts])
     result = grasp_quality(
         np.array([c.position for c in contacts]),
-        forces,
+        axes_of(contacts),
         params.mu,
         params.edges,
         params.rho,
@@ -53,3 +60,11 @@ def score(contacts: Sequence[Contact], params: QualityParams, reference: Sequenc
     )
     measured = result.measured.as_dict() if result.measured is not None else None
     return {"unit": result.unit.as_dict(), "measured": measured}
+
+
+def axes_of(contacts: Sequence[Contact]) -> np.ndarray:
+    """(n, 3) cone axes: the inward surface normals when every contact has one (a shape is set),
+    else the measured forces (the paper's)."""
+    if all(c.normal is not None for c in contacts):
+        return np.array([c.normal for c in contacts])
+    return np.array([c.force for c in contacts])

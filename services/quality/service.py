@@ -18,12 +18,12 @@ import zenoh
 from common.messages import ENCODING, FINGERS, Forces, Joints, MessageError, Pose, decode_payload, pack
 from common.service import Service, ServiceConfig
 from common.sync import LateRun, PoseBuffer, StampBounds, StreamBuffer
-from services.quality.core.contacts import Contact, ContactModel, contacts, refusals
+from services.quality.core.contacts import Contact, ContactModel, contacts, refusals, slipping
 from services.quality.core.uncertainty import Decimated, Grasp, with_lower_bounds
 from services.quality.history import MetricsRing, parse_history_parameters
 from services.quality.pace import Pace
 from services.quality.params import QualityParams, Unservable
-from services.quality.score import score
+from services.quality.score import axes_of, score
 from services.quality.state import load_params, save_params
 from services.quality.warm_up import warm_up
 
@@ -498,8 +498,8 @@ class QualityPipeline:
             return None
         q, pose, palm, ages = formed
         sensed = self.smoothed(forces)
-        found, states = contacts(self.config.contact, q, sensed, pose, palm)
         params = self.params
+        found, states = contacts(self.config.contact, q, sensed, pose, palm, params.shape)
         result = score(found, params, self.config.reference)
         self._seq += 1
         block = self._band(found, params, result, forces.stamp, pose, palm)
@@ -508,7 +508,8 @@ class QualityPipeline:
             "stamp": forces.stamp,
             "seq": self._seq,
             **result,
-            "contacts": [contact_map(c) for c in found],
+            "contacts": [contact_map(c, params.mu) for c in found],
+            "shape": params.shape.kind if params.shape is not None else None,
             "fingers": states,
             "refused": refusals(self.config.contact, sensed, states),
             "overload": forces.overload or {},
@@ -542,8 +543,8 @@ class QualityPipeline:
 
                 hand = object_from_palm(self.config.contact, pose, palm) @ invert(self.config.palm_in_hand_receiver)
                 receivers = np.array([[0.0, 0.0, 0.0], hand[:3, 3]])
-            grasp = Grasp(
-                np.array([c.position for c in found]), forces, np.linalg.norm(forces, axis=1), params.mu,
+            grasp = Grasp(  # the cones' axes as scored: the surface normals with a shape (score.axes_of)
+                np.array([c.position for c in found]), axes_of(found), np.linalg.norm(forces, axis=1), params.mu,
                 params.edges, params.rho, np.asarray(self.config.reference, dtype=np.float64),
                 dome_radius=self.config.contact.dome_radius, receivers=receivers,
                 slots=np.array([FINGERS.index(c.finger) for c in found]),
@@ -680,13 +681,19 @@ class QualityPipeline:
         self.svc.set_state("stale", "; ".join(parts))
 
 
-def contact_map(contact: Contact) -> dict[str, Any]:
-    return {
+def contact_map(contact: Contact, mu: float | None = None) -> dict[str, Any]:
+    """A contact of the metrics; with the object's shape also its inward ``normal`` and whether
+    the force lies outside the friction cone of ``mu`` about it (``slipping``)."""
+    out: dict[str, Any] = {
         "finger": contact.finger,
         "position": [float(x) for x in contact.position],
         "force": [float(x) for x in contact.force],
         "angle": contact.angle,
     }
+    if contact.normal is not None:
+        out["normal"] = [float(x) for x in contact.normal]
+        out["slipping"] = bool(slipping(contact, mu)) if mu is not None else None
+    return out
 
 
 def main(config: QualityConfig) -> int:

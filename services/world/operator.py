@@ -19,7 +19,7 @@ from common.client import get
 from common.keys import Keys
 from common.messages import Event, MessageError, Metrics, unpack_map
 from services.world.health import Monitor, Problem, judge
-from services.world.scenario import Grasp, Scenario
+from services.world.scenario import Grasp, Scenario, SceneObject
 
 log = logging.getLogger("graspq.operator")
 #: a wait of t s of the world's clock gives up when that clock has not advanced t s after
@@ -110,8 +110,11 @@ class Operator:
         scenario: Scenario,
         hold: float | None = None,
         monitor: Monitor | None = None,
+        shapes: bool = False,
     ):
+        """``shapes``: give the quality service each grasp's object shape (``graspq up --shapes``)."""
         self.session = session
+        self.shapes = shapes
         self.keys = keys
         self.scenario = scenario
         self.hold = scenario.hold if hold is None else hold
@@ -153,8 +156,10 @@ class Operator:
         quat = Rotation.from_matrix(pose[:3, :3]).as_quat(scalar_first=True)
         self.put_json(key, {"object": grasp.object, "position": list(pose[:3, 3]), "orientation": list(quat)})
 
-    def set_params(self, mu: float) -> dict[str, Any]:
-        changes = {"mu": mu, "edges": self.scenario.edges, "rho": self.scenario.rho}
+    def set_params(self, mu: float, shape: dict[str, Any] | None = None) -> dict[str, Any]:
+        """The grasp's params and the object's shape (None: the dome estimate, also over a shape a
+        state file kept from an earlier run) to the quality service."""
+        changes: dict[str, Any] = {"mu": mu, "edges": self.scenario.edges, "rho": self.scenario.rho, "shape": shape}
         replies = get(self.session, self.keys.of("quality", "params"), changes, timeout=5.0)
         if not replies:
             raise RuntimeError("quality/params: no reply (is the quality service up?)")
@@ -211,7 +216,7 @@ class Operator:
                 # servo on for every grasp: after a hand fault the hand keeps it off until asked
                 self.put_json(self.keys.of("hand", "servo"), "on")
                 self._scene(grasp)
-                self.set_params(obj.mu)
+                self.set_params(obj.mu, shape_map(obj) if self.shapes else None)
                 notify(i, grasp, "closing")
                 target = [float(x) for x in grasp.target]
                 self.put_json(self.keys.of("hand", "target"), target)
@@ -245,6 +250,14 @@ class Operator:
             self.mark("run_end")
 
 
+def shape_map(obj: SceneObject) -> dict[str, Any]:
+    """The object's shape as quality/params takes it: in the object's receiver frame, where the
+    shape's own frame has its origin at -receiver (axes shared; services/world/physics.py)."""
+    out = obj.shape.to_map()
+    out["origin"] = [float(x) for x in np.asarray(obj.shape.origin) - obj.receiver]
+    return out
+
+
 def not_run(grasp: Grasp, mu: float, why: str) -> GraspRecord:
     """The record of a grasp the experiment never reached (shown invalid, with ``why``)."""
     record = GraspRecord(grasp, mu, run=False)
@@ -258,10 +271,13 @@ def summarise(
     edges: int,
     rho: float,
     expected_rate: float = 0.0,
+    shapes: bool = False,
 ) -> dict[str, Any]:
     """Mean and spread of both measures for both cases, for the pipeline and for the truth; and
     whether the grasp is valid (``valid``, ``reason``, ``log``: the service whose log tells more).
-    An invalid grasp's measured values are None: they were not measured, whatever they read."""
+    An invalid grasp's measured values are None: they were not measured, whatever they read.
+    ``shapes``: the pipeline knew the objects' shapes, so its cones are about the surface normals;
+    the truth is then scored the same way (``axis: normal``, on the true contacts and normals)."""
     problems = judge(record, expected_rate) if record.run else list(record.problems)
     out: dict[str, Any] = {
         "grasp": record.grasp.name,
@@ -274,6 +290,7 @@ def summarise(
         "log": next((p.service for p in problems if p.service), None),
         "logs": list(dict.fromkeys(p.service for p in problems if p.service)),
         "hold_s": record.closed - record.opened if record.opened is not None and record.closed is not None else None,
+        "shapes": shapes,
     }
     truth_results: list[dict[str, Any] | None] = []
     for truth in record.truth:
@@ -281,13 +298,17 @@ def summarise(
         if not contacts:
             truth_results.append(None)
             continue
-        grasp = {
+        grasp: dict[str, Any] = {
             "mu": truth.get("mu") or record.mu,
             "edges": edges,
             "rho": rho,
             "reference": [0.0, 0.0, 0.0],
             "contacts": [{"position": c["position"], "force": c["force"]} for c in contacts],
         }
+        if shapes:
+            grasp["axis"] = "normal"
+            for out_contact, c in zip(grasp["contacts"], contacts, strict=True):
+                out_contact["normal"] = c["normal"]
         truth_results.append(evaluate(grasp))
     metrics = record.metrics if not problems else []
     for case in CASES:
@@ -301,6 +322,9 @@ def summarise(
     out["force_closure"] = float(np.mean(closure)) if closure else None
     out["truth.force_closure"] = float(np.mean(truth_closure)) if truth_closure else None
     out["fingers_in_contact"] = sorted({c["finger"] for m in metrics for c in m.get("contacts", [])})
+    # with shapes: the share of the hold's contacts whose force lay outside the cone about the normal
+    slips = [bool(c["slipping"]) for m in metrics for c in m.get("contacts", []) if c.get("slipping") is not None]
+    out["slipping"] = float(np.mean(slips)) if slips else None
     out.update(band_summary(metrics))
     return out
 

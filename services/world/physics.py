@@ -25,12 +25,14 @@ from services.world.scenario import SceneObject
 
 @dataclass(frozen=True)
 class FingerContact:
-    """One finger's contact, object frame: true point on the surface and force on the object (N)."""
+    """One finger's contact, object frame: true point on the surface, force on the object (N) and
+    the surface's inward unit normal there."""
 
     finger: str
     position: np.ndarray
     force: np.ndarray
     force_sensor: np.ndarray  # the same force in the sensor frame, before noise
+    normal: np.ndarray
 
 
 class ContactWorld:
@@ -125,7 +127,7 @@ class ContactWorld:
                 rot_palm_obj = self._palm_obj[:3, :3]
                 force_palm = rot_palm_obj @ force
                 force_sensor = sensors[i, :3, :3].T @ force_palm
-                found.append(FingerContact(finger, surface, force, force_sensor))
+                found.append(FingerContact(finger, surface, force, force_sensor, -normal))
                 point_palm = self._palm_obj[:3, :3] @ surface + self._palm_obj[:3, 3]
                 reaction = -force_palm  # the object pushes back on the finger
                 moment = np.cross(point_palm - centre_palm, reaction)

@@ -96,6 +96,14 @@ def markdown(rows: list[dict[str, Any]], title: str) -> str:
         "P(FC): the share of perturbed grasps in force closure, case A (docs/quality.md, Uncertainty).",
         "An invalid grasp was not measured (a fault, a dead service, a stale stream, too few metrics);",
         "its Valid cell says why.",
+        *(
+            [
+                "Contacts refined by the objects' shapes (graspq up --shapes): each contact is the surface point",
+                "nearest the dome, the cones are about the surface normals, and the truth is scored the same way.",
+            ]
+            if any(row.get("shapes") for row in rows)
+            else []
+        ),
         "",
         "| " + " | ".join(head) + " |",
         "|" + "---|" * len(head),
@@ -159,6 +167,7 @@ def write(rows: list[dict[str, Any]], folder: Path, title: str) -> list[Path]:
                 *(f"{k}.{s}" for k in keys for s in ("mean", "std")),
                 *(f"truth.{k}.{s}" for k in keys for s in ("mean", "std")),
                 *(f"{c}.{f}" for c in ("unit", "measured") for f in BAND_FIELDS),
+                "shapes",
             ]
         )
         for row in rows:
@@ -175,6 +184,7 @@ def write(rows: list[dict[str, Any]], folder: Path, title: str) -> list[Path]:
                     *(row[k][s] for k in keys for s in ("mean", "std")),
                     *(row[f"truth.{k}"][s] for k in keys for s in ("mean", "std")),
                     *(band_value(row, c, f) for c in ("unit", "measured") for f in BAND_FIELDS),
+                    row.get("shapes", False),
                 ]
             )
     js = folder / "results.json"

@@ -15,7 +15,7 @@ from common.geometry import transform_of
 from common.kinematics import HandModel, SensorMount, default_mounts, mounts_from_config
 from common.messages import FINGERS
 from common.settings import load_yaml
-from services.world.geometry import Shape
+from common.shapes import Shape, ShapeError
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_SCENARIO = ROOT / "config" / "scenarios" / "paper.yaml"
@@ -146,8 +146,10 @@ def parse(data: dict[str, Any], name: str = "scenario") -> Scenario:
         size_list = [size] if isinstance(size, int | float) else size
         try:
             shape = Shape(str(spec.get("shape")), tuple(float(s) for s in size_list or ()))
+        except ShapeError as exc:  # the scenario names the kind ``shape``
+            raise ScenarioError(f"{where}{'shape' if exc.field == 'kind' else exc.field}: {exc.problem}") from None
         except (TypeError, ValueError) as exc:
-            raise ScenarioError(f"{where}{exc}") from None
+            raise ScenarioError(f"{where}size: expected numbers ({exc})") from None
         objects[obj_name] = SceneObject(
             obj_name,
             shape,

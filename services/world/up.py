@@ -74,6 +74,12 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         help="bridge the rig to ROS 2 (graspq ros2: topics /graspq/<rig>/... over rmw_zenoh, domain 0; docs/ros2.md)",
     )
     p.add_argument(
+        "--shapes",
+        action="store_true",
+        help="give the quality service each object's shape: contacts on the surface, cones about its normals "
+        "(docs/quality.md); the truth is scored the same way",
+    )
+    p.add_argument(
         "--inject", choices=INJECT, metavar="FAULT", help="put a fault into the first grasp's hold (tests; docs/rig.md)"
     )
     args = p.parse_args(argv)
@@ -174,9 +180,12 @@ def report(
         done = {r.grasp.name for r in operator.records}
         mu = {g.name: scenario.objects[g.object].mu for g in args.selected}
         records += [not_run(g, mu[g.name], stopped) for g in args.selected if g.name not in done]
-    rows = [summarise(r, evaluate, scenario.edges, scenario.rho, METRICS_RATE) for r in records]
+    rows = [summarise(r, evaluate, scenario.edges, scenario.rho, METRICS_RATE, args.shapes) for r in records]
     if rows:
-        title = f"graspq: grasp quality, scenario {scenario.name}" + (" (interrupted)" if interrupted else "")
+        title = f"graspq: grasp quality, scenario {scenario.name}"
+        title += (", contacts refined by the objects' shapes" if args.shapes else "") + (
+            " (interrupted)" if interrupted else ""
+        )
         console.print(rich_table(rows, title))
         for path in write(rows, out, title):
             console.print(f"wrote {path}")
@@ -246,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
                     url = f"ws://127.0.0.1:{rig.foxglove}"
                     console.print(f"Foxglove: open a connection to {url}", soft_wrap=True, highlight=False)
                 monitor = Monitor(client._session, client.keys, SERVICES, rig.exited)
-                operator = Operator(client._session, client.keys, scenario, args.duration, monitor)
+                operator = Operator(client._session, client.keys, scenario, args.duration, monitor, args.shapes)
                 try:
                     code = experiment(operator, args, stop, console, rig, out)
                     if code == EXIT_INTERRUPTED or not args.keep_running:

@@ -162,6 +162,7 @@ class World:
                     "finger": c.finger,
                     "position": [float(x) for x in c.position],
                     "force": [float(x) for x in c.force],
+                    "normal": [float(x) for x in c.normal],
                 }
                 for c in contacts
             ],

@@ -3,7 +3,9 @@
 Conventions (docs/quality.md, docs/hardware.md): each ``tactile/forces`` reading is the force the
 fingertip applies to the object, in that sensor's frame (+z out of the dome, compression positive;
 the tactile driver turns the DAQ's force-on-the-sensor around with its ``sign``). The contact lies
-on the dome sphere where the force direction leaves it: p = c + r * f / |f|. The object frame is the frame
+on the dome sphere where the force direction leaves it: p = c + r * f / |f| (the paper's estimate); when
+the object's shape is known, it is the surface point nearest to the dome centre c instead, with the
+surface's inward normal as the cone axis (docs/quality.md). The object frame is the frame
 of the tracker receiver fixed to the object; the palm sits at a static, configured pose in the
 tracker frame (or is tracked by a second receiver).
 """
@@ -13,6 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -110,14 +113,36 @@ class ContactModel:
         return _latest(self._cache, key, lambda: _sensor_frames(q, origins, kx, kx2, mounted, base))
 
 
+class Surface(Protocol):
+    """An object's surface in the object frame (``common.shapes.Shape``; the core imports no shape)."""
+
+    def nearest(self, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The surface point nearest to ``point`` (3,) and the outward unit normal there."""
+        ...
+
+
 @dataclass(frozen=True)
 class Contact:
-    """One fingertip contact in the object frame (metres, newtons)."""
+    """One fingertip contact in the object frame (metres, newtons); ``normal``: the surface's
+    inward unit normal there when the object's shape is known, else None."""
 
     finger: str
     position: np.ndarray
     force: np.ndarray
     angle: float
+    normal: np.ndarray | None = None
+
+
+def slipping(contact: Contact, mu: float) -> bool | None:
+    """Whether the measured force lies outside the friction cone about the inward normal (its
+    angle from the normal over atan(mu)); None without a normal."""
+    if contact.normal is None:
+        return None
+    size = float(np.linalg.norm(contact.force))
+    if not size > 0.0:
+        return False
+    cosine = max(-1.0, min(1.0, float(contact.force @ contact.normal) / size))
+    return math.acos(cosine) > math.atan(mu)
 
 
 def object_from_palm(model: ContactModel, pose: np.ndarray, palm_in_tracker: np.ndarray | None = None) -> np.ndarray:
@@ -137,10 +162,14 @@ def contacts(
     forces: Mapping[str, Sequence[float]],
     pose: np.ndarray,
     palm_in_tracker: np.ndarray | None = None,
+    shape: Surface | None = None,
 ) -> tuple[list[Contact], dict[str, str]]:
     """Contacts in the object frame and each finger's state.
 
-    q: (16,) joint angles; forces: finger -> (3,) sensor-frame force; pose: (7,) object pose.
+    q: (16,) joint angles; forces: finger -> (3,) sensor-frame force; pose: (7,) object pose;
+    shape: the object's surface in the object frame, or None. Without a shape each contact is where
+    the force leaves the dome; with one, the surface point nearest to the dome centre, with the
+    inward normal there (the dome's own reading then only decides which fingers touch).
     States: ``contact``, ``no_contact`` (below threshold), ``outside_valid_region``, ``no_data``.
     The states come from plain floats, and the fingers in contact are turned into the object
     frame as one batch of arrays (a loop of small numpy calls per finger took a sixth of a 1 kHz
@@ -170,6 +199,12 @@ def contacts(
     frames = model.sensor_frames(q, object_from_palm(model, pose, palm_in_tracker))[index]  # (k, 4, 4)
     vectors = np.array([(f, [c / size for c in f]) for _, size, _, f in used])  # (k, 2, 3): f, f / |f|
     turned = vectors @ frames[:, :3, :3].transpose(0, 2, 1)  # (k, 2, 3), both in the object frame
+    if shape is not None:
+        nearest = [shape.nearest(centre) for centre in frames[:, :3, 3]]
+        return [
+            Contact(FINGERS[i], nearest[k][0], turned[k, 0], angle, -nearest[k][1])
+            for k, (i, _, angle, _) in enumerate(used)
+        ], states
     points = frames[:, :3, 3] + model.dome_radius * turned[:, 1]
     found = [Contact(FINGERS[i], points[k], turned[k, 0], angle) for k, (i, _, angle, _) in enumerate(used)]
     return found, states

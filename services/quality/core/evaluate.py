@@ -2,8 +2,10 @@
 
 Input: {"mu": float >= 0, "edges": int >= 3, "rho": float > 0 (default 1), "reference": [x, y, z]
 (default origin), "contacts": [{"position": [..], "force": [..]?, "normal": [..]?,
-"tangent": [..]?}, ...], "measures": ["sigma_min", "volume", "isotropy"]?, "uncertainty": {error
-model}?}, metres and newtons.
+"tangent": [..]?}, ...], "axis": "force" | "normal"?, "measures": ["sigma_min", "volume",
+"isotropy"]?, "uncertainty": {error model}?}, metres and newtons. ``axis`` (default "force"): each
+friction cone's axis is the contact's force (its normal when it has no force), or with "normal" the
+given inward normal of every contact (an object's known surface), the force giving only the magnitude.
 Output: {"unit": case, "measured": case or None} with case = {"q_lrw", "q_lrw_sum", "force_closure",
 "force_closure_sum"} (+ "volume", "volume_sum" on request; + "q_lrw_lo", "q_lrw_sum_lo" with an
 error model) and "sigma_min", "isotropy" on request; "mc" (the Monte Carlo block, uncertainty.py)
@@ -27,7 +29,8 @@ MAX_EDGES = 64
 #: the ``volume`` measure runs Qhull on the (edges + 1)^contacts Minkowski points (seconds a case
 #: at 4 contacts, m = 8; docs/performance.md); beyond this a request would take minutes or more
 MAX_VOLUME_POINTS = 20_000
-_TOP_KEYS = {"mu", "edges", "rho", "reference", "contacts", "measures", "uncertainty"}
+_TOP_KEYS = {"mu", "edges", "rho", "reference", "contacts", "axis", "measures", "uncertainty"}
+AXES = ("force", "normal")
 _CONTACT_KEYS = {"position", "force", "normal", "tangent"}
 
 
@@ -93,6 +96,9 @@ def evaluate(grasp: dict[str, Any], measures: list[str] | None = None) -> dict[s
     if rho <= 0.0:
         raise GraspInputError("rho", "must be > 0")
     reference = _vector(grasp.get("reference", [0.0, 0.0, 0.0]), "reference")
+    axis = grasp.get("axis", "force")
+    if axis not in AXES:
+        raise GraspInputError("axis", f"expected one of {', '.join(AXES)}, got {axis!r}")
     wanted = parse_measures(grasp.get("measures", []))
     if measures:
         wanted = list(dict.fromkeys([*wanted, *parse_measures(measures, "--measures")]))
@@ -137,6 +143,12 @@ def evaluate(grasp: dict[str, Any], measures: list[str] | None = None) -> dict[s
     has_force &= magnitudes > 0.0
     axes = []
     for i in range(len(contacts)):
+        if axis == "normal":
+            normal = normals[i]
+            if normal is None:
+                raise GraspInputError(f"contacts[{i}].normal", 'required with "axis": "normal"')
+            axes.append(normal)
+            continue
         if has_force[i]:
             axes.append(forces[i])
             continue
