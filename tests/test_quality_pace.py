@@ -45,6 +45,17 @@ def test_too_few_metrics_are_named_with_their_rate_and_lateness() -> None:
     assert f"{1000 * 3 * LATE_S:.0f} ms after their force samples" in why, why
 
 
+def test_late_metrics_at_their_rate_are_noted_not_short() -> None:
+    """The rate kept but every metric 0.3 s after its forces: a note for a running status."""
+    pace = Pace(max_rate=100.0)
+    end = fed(pace, 2 * WINDOW, forces_hz=1000.0, metrics_hz=100.0, age=2 * LATE_S)
+    assert pace.short(end) is None
+    note = pace.lateness(end)
+    assert note is not None and f"metrics {1000 * 2 * LATE_S:.0f} ms after their force samples" in note, note
+    on_time = Pace(max_rate=100.0)
+    assert on_time.lateness(fed(on_time, 2 * WINDOW, 1000.0, 100.0, age=0.5 * LATE_S)) is None
+
+
 def test_slow_forces_lower_what_is_allowed() -> None:
     """Forces at 40 Hz allow only 40 Hz of metrics: 25 Hz is short of it, 30 Hz is not."""
     pace = Pace(max_rate=100.0)

@@ -16,7 +16,10 @@ WINDOW = 3.0
 #: stream (the same share under which ``graspq up`` marks a grasp invalid)
 MIN_SHARE = 0.5
 #: a metric later than this after its force sample (p99 over the window) is named in the detail
+#: (of a ``running`` status too: the rate kept, the age not)
 LATE_S = 0.15
+#: s between two recomputations of the lateness note (a sort of the window's ages)
+NOTE_PERIOD = 0.5
 
 
 class Pace:
@@ -28,6 +31,8 @@ class Pace:
         self._forces: deque[float] = deque()
         self._metrics: deque[tuple[float, float]] = deque()  # (time, age of its force sample)
         self._start: float | None = None
+        self._noted = -1e9  # when the lateness note was made
+        self._note: str | None = None
 
     def forces(self, now: float) -> None:
         if self._start is None:
@@ -53,6 +58,19 @@ class Pace:
             return None
         p99 = ages[min(len(ages) - 1, int(0.99 * len(ages)))]
         return p99 if p99 > LATE_S else None
+
+    def lateness(self, now: float) -> str | None:
+        """A note for a ``running`` status while the metrics keep their rate but come late (p99
+        over ``LATE_S`` after their force samples); recomputed at most every ``NOTE_PERIOD``."""
+        if now - self._noted >= NOTE_PERIOD:
+            self._noted = now
+            late = self.late()
+            self._note = (
+                None
+                if late is None
+                else f"metrics {1000 * late:.0f} ms after their force samples (p99 over the last {self.window:g} s)"
+            )
+        return self._note
 
     def short(self, now: float) -> str | None:
         """Why the metrics fall short of the rate the forces allow, or None while they keep it

@@ -631,6 +631,8 @@ class QualityPipeline:
         now = time.monotonic()
         self.pace.metric(now, metrics["age"]["set"])
         notes = [f"holding {name} {metrics['age'][name]:.3f} s (late stream)" for name in metrics["held"]]
+        late = self.pace.lateness(now)
+        notes += [late] if late is not None else []
         short = self.pace.short(now)
         if self._slow > max(2.0 * interval, 0.05):
             rate = f"a set takes {self._slow:.2f} s, so metrics come at most {1.0 / self._slow:.2g} Hz"
