@@ -159,7 +159,10 @@ class RosPublisher:
             # reliable profile, like graspq's own publishers: with DROP a busy 2-core host lost samples
             # in the round-trip test (docs/ros2.md)
             "congestion_control": zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP,
-            "express": True,  # each sample at once: the streams are small and latency-bound
+            # batched by Zenoh (only while its link is busy): a force sample's four WrenchStamped then
+            # leave in one write; express cost the thumb's sample 0.1-0.7 ms more at p50 and 4-6 % of
+            # a core in the bench's alternating runs (docs/ros2.md)
+            "express": False,
         }
         session = node.service.session
         if qos.durability == "transient_local":  # late joiners get the last `depth` samples
