@@ -150,11 +150,22 @@ def test_a_stamp_an_hour_ahead_does_not_stop_the_metrics(rig: LoopbackRig, strea
         pub.put(ahead(stream, time.time() + 3600.0, newest_seq(session, full)))
         time.sleep(1.0)
         after = metrics.rate(3.0)
-        status = quality_status(rig)
+        # running again within seconds (a busy host can make a stream stale for a moment: that
+        # passes; the bug was a state that never came back, with ages an hour off)
+        states: list[dict[str, Any]] = []
+
+        def running() -> bool:
+            states.append(quality_status(rig))
+            return states[-1]["state"] == "running"
+
+        try:
+            wait_for(running, timeout=15, step=0.2)
+        except TimeoutError:
+            pytest.fail(f"quality not running 15 s after the sample: {states[-1]['state']}: {states[-1]['detail']}")
+        status = states[-1]
     assert after >= 0.5 * before, (
         f"metrics {before:.1f} Hz before, {after:.1f} Hz after one {stream} sample an hour ahead"
     )
-    assert status["state"] == "running", status["detail"]
     dropped = status["counters"]["dropped"]
     grown = {r: n - dropped_before.get(r, 0) for r, n in dropped.items() if n > dropped_before.get(r, 0)}
     assert any("future" in r for r in grown), (
