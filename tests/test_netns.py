@@ -88,7 +88,10 @@ def test_metrics_flow_from_the_devices_host_to_a_script_on_another(lab: Lab, tmp
     result = json.loads(out.strip().splitlines()[-1])
     assert result.get("count", 0) > 0, f"{result}\n{logs(lab)}"
     assert result["rate"] > 10, result
-    assert result["quality"].get("state") in ("running", "stale"), result  # it answered status too
+    # it answered status too; on a busy host the metrics can fall under half their rate, and the
+    # status then says so (degraded, naming the rate the forces allow)
+    quality = result["quality"]
+    assert quality.get("state") in ("running", "stale") or "the forces allow" in quality.get("detail", ""), result
     query = lab.run("client", "-m", "common", "query", "quality/evaluate", "--rig", RIG, "--connect",
                     lab.endpoint("client"), "--payload", GRASP, "--timeout", "5", *viewer)  # fmt: skip
     code, out = finished(query)
