@@ -169,9 +169,10 @@ def resolve(
             raise ValueError(f"GRASPQ_RECONNECT: {env['GRASPQ_RECONNECT']!r} is not a number of seconds") from None
     if reconnect is not None and not 0.01 <= reconnect <= 60:
         raise ValueError(f"--reconnect: {reconnect!r} s is outside 0.01-60 s")
+    where = "--streams" if streams else "GRASPQ_STREAMS"
     streams = streams or env.get("GRASPQ_STREAMS") or "tcp"
     if streams not in STREAMS:
-        raise ValueError(f"--streams: {streams!r} is not one of {', '.join(STREAMS)}")
+        raise ValueError(f"{where}: {streams!r} is not one of {', '.join(STREAMS)}")
     if streams == "udp":
         for endpoint in [*connect, *listen]:
             if not endpoint.startswith(("tcp/", "udp/")):

@@ -70,7 +70,7 @@ def test_udp_streams_add_a_udp_twin_to_each_tcp_endpoint() -> None:
     ("kwargs", "env", "field"),
     [
         ({"streams": "quic"}, {}, "--streams: 'quic' is not one of tcp, udp"),
-        ({}, {"GRASPQ_STREAMS": "fast"}, "--streams: 'fast' is not one of tcp, udp"),
+        ({}, {"GRASPQ_STREAMS": "fast"}, "GRASPQ_STREAMS: 'fast' is not one of tcp, udp"),
         ({"streams": "udp", "connect": ["tls/10.1.2.3:7447"]}, {}, "--streams udp: 'tls/10.1.2.3:7447' is not a tcp/"),
     ],
 )
