@@ -64,9 +64,11 @@ def test_short_run_agrees_with_ground_truth(tmp_path: Path) -> None:
 def test_shapes_put_the_contacts_on_the_surface_and_agree_with_the_truth(tmp_path: Path) -> None:
     """``--shapes``: the operator gives the quality service the object's shape, every metrics
     contact then carries its normal and slipping flag, and the truth is scored the same way (cones
-    about the true normals), so the two agree far closer than the dome estimate's 15 %."""
+    about the true normals), so the two agree far closer than the dome estimate's 15 %. Grasp I: in
+    one run VIII, as a run's first grasp, had index and middle touching in the world while their
+    sensors read nothing (a simulated dome, like a real one, does not feel a touch from behind)."""
     rig = f"ups{os.getpid()}"
-    args = ["-m", "services.world.up", "--headless", "--grasps", "VIII", "--duration", "0.6", "--shapes"]
+    args = ["-m", "services.world.up", "--headless", "--grasps", "I", "--duration", "0.6", "--shapes"]
     args += ["--rig", rig, "--port", str(free_port()), "--out", str(tmp_path)]
     with Proc(*args) as up:
         code = up.popen.wait(150)
