@@ -83,6 +83,7 @@ class Setup:
     aim: dict[str, SensorMount] = field(default_factory=dict)  # simulated presses aim here, not the config
     servo_lost: int = 0  # times a press found the servo off (a hand fault): such a press is tried again
     failed_tries: int = 0  # presses cut by the hand (servo off, finger let go, never at rest)
+    unsettled: int = 0  # presses skipped as the forces never agreed with the world's press (a lagging stream)
 
     @property
     def reach(self) -> float:
@@ -116,12 +117,17 @@ def _press_sim(setup: Setup, finger: str, direction: tuple[float, float, float],
             print(f"  {finger} {what}: try {attempt}: the hand did not come to rest with the servo on", flush=True)
             setup.failed_tries += 1
             continue
-        faults = setup.servo_lost
+        faults, unsettled = setup.servo_lost, setup.unsettled
         touch, touched = _walk_probe(setup, finger, direction, q)
         moved = float(np.max(np.abs(setup.link.current_joints() - q)))
         if touch is not None and moved < HELD:
             return touch
         setup.link.place_probe(None)
+        if setup.unsettled != unsettled and attempt < SIM_ATTEMPTS:
+            # the tactile stream lagged the world's press on a busy host: the same path again
+            print(f"  {finger} {what}: try {attempt}: the forces did not settle, trying again", flush=True)
+            time.sleep(0.3)
+            continue
         if setup.servo_lost == faults and moved < HELD:
             why = "the press did not hold" if touched else "the probe never touched the dome"
             print(f"  {finger} {what}: {why} on that path", flush=True)
@@ -301,6 +307,8 @@ def _measure(setup: Setup, finger: str, release: Any) -> fit.Touch | None:
     time.sleep(0.15)
     if found is None:
         print(f"  {finger}: skipped, {why}", flush=True)
+        if why.startswith("the forces did not settle"):
+            setup.unsettled += 1
         return None
     q, position, forces = found
     if float(np.linalg.norm(forces[finger])) < setup.press / 2:
