@@ -421,16 +421,19 @@ def step_mounts(setup: Setup) -> bool:
     fitted: dict[str, SensorMount] = {}
     names = ("straight on", "from +x", "from -x", "from +y", "from -y")
     for finger in setup.fingers:
-        cut = setup.failed_tries
+        cut, lagged = setup.failed_tries, setup.unsettled
         touches = [t for d, n in zip(DIRECTIONS, names, strict=True) if (t := press(setup, finger, d, n))]
         if len(touches) < fit.MIN_TOUCHES:
-            cut = setup.failed_tries - cut
-            why = (
-                f"the hand cut {cut} tries (servo off, finger let go): a simulated hand on a busy host, "
-                "or the hand's bus (docs/hand.md); run it again"
-                if cut
-                else "is the probe tracked and in reach?"
-            )
+            cut, lagged = setup.failed_tries - cut, setup.unsettled - lagged
+            if cut:
+                why = (
+                    f"the hand cut {cut} tries (servo off, finger let go): a simulated hand on a busy host, "
+                    "or the hand's bus (docs/hand.md); run it again"
+                )
+            elif lagged:
+                why = f"the forces did not settle in {lagged} tries (a lagging tactile stream, a busy host); run again"
+            else:
+                why = "is the probe tracked and in reach?"
             print(f"FAIL {finger}: {len(touches)} press(es) of 5: {why}", flush=True)
             ok = False
             continue
