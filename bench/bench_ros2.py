@@ -4,8 +4,10 @@ Starts a router and ``python -m services.ros2`` (out side), publishes ``tactile/
 fingers) at 1 kHz for ~5 s and subscribes both to the graspq key and to the four ROS topics
 (rmw_zenoh keys). The added latency of a sample is its arrival on a ROS key minus its arrival on
 the graspq key, in the same process: what the bridge adds (decode, CDR, attachment, one more hop).
-Prints p50/p99 for the first and last finger sent, lost samples, and the bridge's CPU.
-Run: ``.venv/bin/python bench/bench_ros2.py [seconds]``.
+Prints p50/p99 for the first and last finger sent, lost samples, and the bridge's CPU, for two
+layouts run back to back: the bridge as a client of ``graspq router``, and the bridge as the router
+itself (``graspq ros2 --router``), where a sample reaches the ROS keys without a second hop.
+Run: ``.venv/bin/python bench/bench_ros2.py [seconds] [client|router]``.
 """
 
 from __future__ import annotations
@@ -31,11 +33,39 @@ from services.ros2 import codec  # noqa: E402
 RATE = 1000.0
 
 
+LAYOUTS = {
+    "client": "the bridge a client of graspq router",
+    "router": "the bridge as the router (--router)",
+}
+
+
 def main() -> int:
     seconds = float(sys.argv[1]) if len(sys.argv) > 1 else 5.0
+    layouts = sys.argv[2:] or list(LAYOUTS)
+    unknown = [x for x in layouts if x not in LAYOUTS]
+    if unknown:
+        print(f"bench_ros2: layout {unknown[0]!r} is not one of {', '.join(LAYOUTS)}", file=sys.stderr)
+        return 2
+    p50s: dict[str, float] = {}
+    for layout in layouts:
+        p50 = run(seconds, layout)
+        if p50 is None:
+            return 1
+        p50s[layout] = p50
+    if len(p50s) == 2:
+        print(f"added p50 of the last finger, router / client layout: {p50s['router'] / p50s['client']:.2f}")
+    return 0
+
+
+def run(seconds: float, layout: str) -> float | None:
+    """One layout's run; returns the last finger's added p50 (ms), None when the bridge never published."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = spawn("-m", "common.router", "--listen", endpoint, "--no-auth")
-    bridge = spawn("-m", "services.ros2", "--rig", "bench", "--connect", endpoint)
+    router = None
+    if layout == "router":
+        bridge = spawn("-m", "services.ros2", "--rig", "bench", "--router", "--listen", endpoint, "--no-auth")
+    else:
+        router = spawn("-m", "common.router", "--listen", endpoint, "--no-auth")
+        bridge = spawn("-m", "services.ros2", "--rig", "bench", "--connect", endpoint)
     lock = threading.Lock()
     direct: dict[tuple[int, int], float] = {}  # ROS stamp -> arrival on the graspq key
     ros: dict[str, dict[tuple[int, int], float]] = {f: {} for f in FINGERS}
@@ -72,7 +102,7 @@ def main() -> int:
                 time.sleep(0.01)
             if not ros["index"]:
                 print("bench_ros2: the bridge never published", file=sys.stderr)
-                return 1
+                return None
             time.sleep(0.5)
             with lock:
                 direct.clear()
@@ -114,7 +144,7 @@ def main() -> int:
         added = {
             f: [1e3 * (ros[f][s] - direct[s]) for s in sent if s in ros[f] and s in direct] for f in ("index", "thumb")
         }
-    print(f"ros2 bridge: {n} force samples at {rate:.0f} Hz, 4 fingers each, over {seconds:.1f} s")
+    print(f"ros2 bridge, {LAYOUTS[layout]}: {n} force samples at {rate:.0f} Hz, 4 fingers each, over {seconds:.1f} s")
     for finger, values in added.items():
         print(
             f"  added latency, {finger:<5} (sent {'first' if finger == 'index' else 'last'}): "
@@ -124,7 +154,7 @@ def main() -> int:
     print(f"  bridge CPU: {100 * cpu:.0f} % of one core, from the first sample until the ROS keys went quiet")
     print(f"  the last ROS samples came within {behind:.1f} s after the last was sent (1 s of it is the quiet check)")
     print(f"  load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    return 0
+    return percentile(added["thumb"], 0.5)
 
 
 if __name__ == "__main__":

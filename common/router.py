@@ -22,7 +22,7 @@ import zenoh
 
 from common import security
 from common.keys import check_rig
-from common.session import ZenohOptions, add_zenoh_args, make_config, zenoh_options
+from common.session import ZenohOptions, add_zenoh_args, flatten, make_config, zenoh_options
 
 log = logging.getLogger("graspq.router")
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
@@ -48,19 +48,6 @@ def run_router(
     return 0
 
 
-def flatten(settings: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
-    """Leaf paths of a config map, so inserting them keeps the file's other settings; the
-    ``access_control`` block goes in whole (its lists are one setting)."""
-    out: list[tuple[str, Any]] = []
-    for key, value in settings.items():
-        path = f"{prefix}{key}"
-        if isinstance(value, dict) and key != "access_control":
-            out += flatten(value, path + "/")
-        else:
-            out.append((path, value))
-    return out
-
-
 def file_secures(options: ZenohOptions) -> bool:
     """True when the --zenoh-config file brings its own usrpwd dictionary or access control."""
     if not options.config_file:
@@ -70,14 +57,8 @@ def file_secures(options: ZenohOptions) -> bool:
     return bool(dictionary) or bool(json.loads(config.get_json("access_control/enabled")))
 
 
-def parse(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(
-        prog="graspq router", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    add_zenoh_args(parser)
-    parser.add_argument(
-        "--rig", default=os.environ.get("GRASPQ_RIG", "default"), help="rig the access control is for (GRASPQ_RIG)"
-    )
+def add_security_args(parser: argparse.ArgumentParser) -> argparse._ArgumentGroup:
+    """The router's login and access-control flags (also ``graspq ros2 --router``'s)."""
     sec = parser.add_argument_group("security (docs/security.md)")
     sec.add_argument(
         "--secrets",
@@ -89,17 +70,35 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         action="store_true",
         help="no login and no access control: anyone who reaches the port may publish (tests, a closed bench)",
     )
-    sec.add_argument("--init-only", action="store_true", help="write the credentials directory and exit")
     sec.add_argument("--tls-cert", type=Path, metavar="FILE", help="router certificate (PEM) for tls/ listeners")
     sec.add_argument("--tls-key", type=Path, metavar="FILE", help="the certificate's private key (PEM)")
     sec.add_argument("--tls-ca", type=Path, metavar="FILE", help="CA the clients check the router against (PEM)")
+    return sec
+
+
+def tls_of(args: argparse.Namespace) -> security.Tls:
+    """The --tls-* flags, checked (ValueError names the one that is wrong)."""
+    tls = security.Tls(args.tls_cert, args.tls_key, args.tls_ca)
+    tls.check()
+    return tls
+
+
+def parse(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="graspq router", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    add_zenoh_args(parser)
+    parser.add_argument(
+        "--rig", default=os.environ.get("GRASPQ_RIG", "default"), help="rig the access control is for (GRASPQ_RIG)"
+    )
+    sec = add_security_args(parser)
+    sec.add_argument("--init-only", action="store_true", help="write the credentials directory and exit")
     parser.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
     args = parser.parse_args(argv)
     try:
         check_rig(args.rig)
         args.options = zenoh_options(args, default_mode="router", router=True)
-        args.tls = security.Tls(args.tls_cert, args.tls_key, args.tls_ca)
-        args.tls.check()
+        args.tls = tls_of(args)
         if args.no_auth and args.init_only:
             raise ValueError("--init-only: writes credentials, which --no-auth does without")
     except ValueError as exc:
@@ -120,18 +119,24 @@ def secure(args: argparse.Namespace) -> dict[str, Any]:
     return security.router_settings(creds.directory, args.rig, args.tls)
 
 
+def router_settings(args: argparse.Namespace, init_only: bool = False) -> dict[str, Any]:
+    """The config settings for the router's login and access control: none with --no-auth, the
+    --zenoh-config file's own when it brings them, else the credentials directory's (made if
+    missing). ``args``: the security flags, ``rig``, ``tls`` and ``options``."""
+    if args.no_auth:
+        log.warning("--no-auth: no login and no access control on %s", ", ".join(args.options.listen))
+        return security.router_settings_tls(args.tls)
+    if file_secures(args.options) and not init_only:
+        log.info("login and access control from %s", args.options.config_file)
+        return security.router_settings_tls(args.tls)
+    return secure(args)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
-        if args.no_auth:
-            settings = security.router_settings_tls(args.tls)
-            log.warning("--no-auth: no login and no access control on %s", ", ".join(args.options.listen))
-        elif file_secures(args.options) and not args.init_only:
-            settings = security.router_settings_tls(args.tls)
-            log.info("login and access control from %s", args.options.config_file)
-        else:
-            settings = secure(args)
+        settings = router_settings(args, init_only=args.init_only)
         if args.init_only:
             return 0
     except (OSError, ValueError) as exc:

@@ -68,6 +68,8 @@ class ZenohOptions:
     config_file: str | None = None
     reconnect: float | None = None
     streams: str = "tcp"
+    #: config settings written over the file's, by path (a router's login and access control)
+    settings: dict[str, Any] = field(default_factory=dict)
 
     def endpoints(self) -> list[str]:
         """Connect endpoints, defaulting to the local router for a client."""
@@ -263,10 +265,25 @@ def make_config(options: ZenohOptions) -> zenoh.Config:
             "period_increase_factor": 2.0,
         }
         config.insert_json5("connect/retry", json.dumps(retry))
+    for key, value in flatten(options.settings):
+        config.insert_json5(key, json.dumps(value))
     # Only loopback traffic is allowed on these machines, and labs rarely want discovery by
     # broadcast: multicast scouting is off in every graspq configuration.
     config.insert_json5("scouting/multicast/enabled", "false")
     return config
+
+
+def flatten(settings: Mapping[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    """Leaf paths of a config map, so inserting them keeps the file's other settings; the
+    ``access_control`` block goes in whole (its lists are one setting)."""
+    out: list[tuple[str, Any]] = []
+    for key, value in settings.items():
+        path = f"{prefix}{key}"
+        if isinstance(value, Mapping) and key != "access_control":
+            out += flatten(value, path + "/")
+        else:
+            out.append((path, value))
+    return out
 
 
 def _udp_twin(endpoint: str) -> str:

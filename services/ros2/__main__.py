@@ -11,7 +11,9 @@ from typing import Any
 from common.geometry import transform_of
 from common.kinematics import HandModel, mounts_from_config
 from common.messages import FINGERS
+from common.router import add_security_args, router_settings, tls_of
 from common.service import add_common_args, common_config, parse_or_exit, run
+from common.session import DEFAULT_LISTEN, zenoh_options
 from common.settings import load_yaml, whole_number
 from services.ros2.bridge import TIMESTAMPING, Frames, HandGeometry, InMap, Ros2Config
 from services.ros2.bridge import main as run_bridge
@@ -43,7 +45,15 @@ def build_parser() -> argparse.ArgumentParser:
         "frames on /tf (default config/quality.yaml)",
     )
     parser.add_argument("--no-sensor-tf", action="store_true", help="do not send tracker -> palm -> sensors on /tf")
+    parser.add_argument(
+        "--router",
+        action="store_true",
+        help="be the rig's router too, in place of `graspq router` (listens on --listen, default "
+        f"{DEFAULT_LISTEN}, with its login and access control): graspq's samples reach ROS without "
+        "a second hop through a router (docs/ros2.md)",
+    )
     add_common_args(parser)
+    add_security_args(parser)
     return parser
 
 
@@ -160,6 +170,12 @@ def build_config(args: argparse.Namespace) -> Ros2Config:
     except FormatError as exc:
         raise ValueError(str(exc)) from None
     common = common_config(args)
+    if args.router:
+        common["zenoh"] = hosted_router(args, common["rig"])
+    else:
+        given = next((f for f in ("secrets", "no_auth", "tls_cert", "tls_key", "tls_ca") if getattr(args, f)), None)
+        if given:
+            raise ValueError(f"--{given.replace('_', '-')}: a router's setting, only with --router")
     if qos.durability == "transient_local" and not common["zenoh"].config_file:
         raise ValueError(f"--durability transient_local: {TIMESTAMPING}")
     config = Ros2Config(
@@ -174,6 +190,18 @@ def build_config(args: argparse.Namespace) -> Ros2Config:
         **extra,
     )
     return config.validate()
+
+
+def hosted_router(args: argparse.Namespace, rig: str) -> Any:
+    """The Zenoh options of ``--router``: ``graspq router``'s (a router, listening on --listen or
+    DEFAULT_LISTEN, connecting only where told), with its login and access control."""
+    args.rig, args.options, args.tls = rig, zenoh_options(args, router=True), tls_of(args)
+    options = args.options
+    try:
+        options.settings = router_settings(args)
+    except OSError as exc:
+        raise ValueError(f"--secrets: {exc}") from None
+    return options
 
 
 def main(argv: list[str] | None = None) -> int:

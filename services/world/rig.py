@@ -116,7 +116,8 @@ class Rig(Closeable):
         self.record = record
         #: the port of ``graspq foxglove`` (a free one when that is taken; None: no viewer)
         self.foxglove = pick_port(foxglove) if foxglove is not None else None
-        #: run ``graspq ros2`` (the rig's streams as ROS 2 topics over rmw_zenoh) with the rig
+        #: run ``graspq ros2 --router`` (the rig's streams as ROS 2 topics over rmw_zenoh) as the
+        #: rig's router, in place of ``graspq router``
         self.ros2 = ros2
         wanted = {"recorder": record is not None, "foxglove": foxglove is not None, "ros2": ros2}
         tools = tuple(name for name, on in wanted.items() if on)
@@ -164,9 +165,13 @@ class Rig(Closeable):
     def start(self, timeout: float = 30.0) -> dict[str, str]:
         """Router, world (devices on ptys), then the four services; returns the device paths."""
         secrets = ["--rig", self.rig, "--secrets", str(self.credentials.directory)]
-        self._spawn("router", "-m", "common.router", "--listen", self.endpoint, *secrets)
         settings = Path(self._tmp.name) / "quality.yaml"
         settings.write_text(yaml.safe_dump(quality_settings(self.scenario)))
+        if self.ros2:  # the bridge is the router: samples reach ROS without a second hop (docs/ros2.md)
+            bridge = ["--router", "--listen", self.endpoint, *secrets, "--quality-config", str(settings)]
+            self._spawn("router", "-m", "services.ros2", *bridge)
+        else:
+            self._spawn("router", "-m", "common.router", "--listen", self.endpoint, *secrets)
         if self.record is not None:  # first, so that it has every stream from its first sample
             recording = ["-o", str(self.record), "--overwrite", "--attach", str(settings)]
             self._spawn("recorder", "-m", "services.recorder.record", *self._common("recorder"), *recording)
@@ -190,8 +195,6 @@ class Rig(Closeable):
         if self.foxglove is not None:
             viewer = ["--port", str(self.foxglove), "--quality-config", str(settings)]
             self._spawn("foxglove", "-m", "services.foxglove", *self._common("foxglove"), *viewer)
-        if self.ros2:
-            self._spawn("ros2", "-m", "services.ros2", *self._common("ros2"), "--quality-config", str(settings))
         return dict(devices)
 
     def _check_alive(self) -> None:

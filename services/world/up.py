@@ -71,7 +71,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--ros2",
         action="store_true",
-        help="bridge the rig to ROS 2 (graspq ros2: topics /graspq/<rig>/... over rmw_zenoh, domain 0; docs/ros2.md)",
+        help="bridge the rig to ROS 2 (graspq ros2 --router, as the rig's router: topics /graspq/<rig>/... over "
+        "rmw_zenoh, domain 0; docs/ros2.md)",
     )
     p.add_argument(
         "--shapes",
