@@ -17,11 +17,14 @@ from services.quality.core.uncertainty import (
     Draws,
     ErrorModel,
     Grasp,
+    _many,
+    _values,
     deltas,
     first_order,
     grasp_of_arrays,
     monte_carlo,
     perturbed,
+    perturbed_all,
     quantile_rank,
     with_lower_bounds,
 )
@@ -337,3 +340,21 @@ def test_decimated_thread_attaches_the_newest_block_with_its_age():
     finally:
         stop.set()
         band.join(30.0)
+
+
+@pytest.mark.parametrize("with_forces", [True, False])
+def test_a_block_scores_each_perturbed_grasp_as_one_call_would(with_forces: bool) -> None:
+    """The block's batch (one compiled call for all its grasps) gives each perturbed grasp exactly
+    the values ``grasp.quality`` gives it, and the rows of ``perturbed_all`` are ``perturbed``'s."""
+    rng = np.random.default_rng(11)
+    p, f = tripod(rng, spread=0.1)
+    grasp = grasp_of_arrays(p, f, 0.3, 5, 1.0, np.zeros(3), dome_radius=0.01)
+    if not with_forces:
+        grasp.magnitudes = None
+    model = ErrorModel().updated({"direction_deg": 5.0, "reference": 0.001})
+    z = Draws(3).get(40, 3, 1, 1.0)
+    batch = _many(grasp, *perturbed_all(grasp, model, z))
+    for i in range(40):
+        one = perturbed(grasp, model, z, i)
+        np.testing.assert_array_equal(batch[i], _values(grasp.quality(*one)))
+    assert (batch[:, 1, 0] > 0).any() == with_forces  # case B only with forces

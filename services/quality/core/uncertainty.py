@@ -21,6 +21,8 @@ bound is ``k`` (default 3) times that RMS. The formulas are in docs/quality.md, 
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import math
 import time
 from collections.abc import Mapping, Sequence
@@ -31,11 +33,15 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import binom, binomtest
 
-from .lrw import GraspQuality, grasp_quality
-from .wrenches import Array
+from . import inner_hull
+from .batch import _run
+from .lrw import VALUES, GraspQuality, QualityError, grasp_quality, wanted_bits
+from .wrenches import Array, as_rows
 
 CASES = ("unit", "measured")
 MODELS = ("q_lrw", "q_lrw_sum")
+#: the nice value of the Monte Carlo thread (``Decimated``), over the service's own
+BAND_NICE = 10
 #: the default-rule pyramid basis switches its helper axis at |e1_x| = 0.9 (wrenches.py)
 _SWITCH = 0.9
 
@@ -242,6 +248,30 @@ def _values(q: GraspQuality) -> Array:
     return out
 
 
+def _many(grasp: Grasp, positions: Array, axes: Array, magnitudes: Array | None, mu: Array, reference: Array) -> Array:
+    """(N, 2, 3) ``_values`` of N variants of ``grasp`` (positions, axes (N, n, 3), magnitudes (N, n)
+    or None, mu (N,), reference (N, 3)): what ``grasp.quality`` gives each, from the same compiled
+    code in one call that releases the GIL, so the Monte Carlo thread does not hold up the metrics."""
+    size, n = positions.shape[0], positions.shape[1]
+    weights = np.ones((size, 2, n))
+    rows = np.zeros((size, 2), np.bool_)
+    rows[:, 0] = True
+    if magnitudes is not None:
+        weights[:, 1] = magnitudes
+        rows[:, 1] = True
+    tangents = np.ascontiguousarray(np.broadcast_to(as_rows(grasp.tangents, n), (size, n, 3)))
+    counts = np.full(size, n, np.int64)
+    raw = np.full((size, 2, 4), np.nan)
+    _run(
+        np.ascontiguousarray(positions, dtype=np.float64), np.ascontiguousarray(axes, dtype=np.float64), tangents,
+        weights, counts, rows, np.ascontiguousarray(mu, dtype=np.float64), int(grasp.edges), float(grasp.rho),
+        np.ascontiguousarray(reference, dtype=np.float64), wanted_bits(VALUES), inner_hull.MAX_POINTS, 0, size, raw,
+    )  # fmt: skip
+    if (counts < 0).any():
+        raise QualityError(f"the expanding hull failed for a perturbed grasp of {n} contacts")
+    return raw[:, :, :3]
+
+
 class Draws:
     """Standard normal draws for N perturbed grasps, kept for ``window`` s (and while the shape
     holds), so successive blocks see the same perturbations and the band does not flicker."""
@@ -287,19 +317,19 @@ def _clip(x: Array, rms: float, per_axis: float, k: float, vector: bool = True) 
 
 
 def _rotate(v: Array, w: Array) -> Array:
-    """Rows of ``v`` (n, 3) turned by the rotation vector ``w`` (3,) (Rodrigues)."""
-    angle = float(np.linalg.norm(w))
-    if angle == 0.0:
-        return v
-    a = w / angle
-    c, s = math.cos(angle), math.sin(angle)
-    return v * c + np.cross(a, v) * s + np.outer(v @ a, a) * (1.0 - c)
+    """Each sample's rows of ``v`` (N, n, 3) turned by its rotation vector, a row of ``w`` (N, 3) (Rodrigues)."""
+    angle = np.linalg.norm(w, axis=1)
+    a = w / np.where(angle > 0.0, angle, 1.0)[:, None]  # a zero turn: a = 0, and v comes back as it was
+    c, s = np.cos(angle)[:, None, None], np.sin(angle)[:, None, None]
+    along = np.einsum("snk,sk->sn", v, a)[:, :, None] * a[:, None, :]
+    return v * c + np.cross(a[:, None, :], v) * s + along * (1.0 - c)
 
 
-def perturbed(
-    grasp: Grasp, model: ErrorModel, z: Mapping[str, Array], i: int
-) -> tuple[Array, Array, Array | None, float, Array]:
-    """Sample ``i`` of the draws ``z`` applied to ``grasp``: (positions, axes, magnitudes, mu, reference).
+def perturbed_all(
+    grasp: Grasp, model: ErrorModel, z: Mapping[str, Array]
+) -> tuple[Array, Array, Array | None, Array, Array]:
+    """Every sample of the draws ``z`` applied to ``grasp``: positions, axes (N, n, 3), magnitudes
+    (N, n) or None, mu (N,), reference (N, 3).
 
     In order: force noise and gain (on contacts with a force), a turn of the direction about an
     axis across it, the contact moved over the dome by that turn, dome and kinematics position
@@ -311,41 +341,51 @@ def perturbed(
     e = _unit_rows(grasp.axes)
     s = np.zeros(n) if grasp.magnitudes is None else np.asarray(grasp.magnitudes, dtype=np.float64)
     has = s > 0.0
-    force = e * s[:, None]
-    noise = _clip(z["noise"][i, rows], sq3 * model.force_noise, model.force_noise, k)
-    gain = _clip(z["gain"][i, rows], model.gain, model.gain, k, vector=False)
-    force = np.where(has[:, None], force * (1.0 + gain)[:, None] + noise, force)
-    size = np.linalg.norm(force, axis=1)
-    axis = np.where((has & (size > 0.0))[:, None], force / np.maximum(size, 1e-300)[:, None], e)
+    force = (e * s[:, None])[None]
+    noise = _clip(z["noise"][:, rows], sq3 * model.force_noise, model.force_noise, k)
+    gain = _clip(z["gain"][:, rows], model.gain, model.gain, k, vector=False)
+    force = np.where(has[None, :, None], force * (1.0 + gain)[:, :, None] + noise, force)
+    size = np.linalg.norm(force, axis=2)
+    axis = np.where((has & (size > 0.0))[:, :, None], force / np.maximum(size, 1e-300)[:, :, None], e)
     # a turn about a random axis across the direction, of an angle with the direction's RMS
-    across = np.cross(axis, z["direction"][i, rows])
-    across /= np.maximum(np.linalg.norm(across, axis=1), 1e-300)[:, None]
+    across = np.cross(axis, z["direction"][:, rows])
+    across /= np.maximum(np.linalg.norm(across, axis=2), 1e-300)[:, :, None]
     rms = math.radians(model.direction_deg)
-    angle = np.clip(np.abs(z["angle"][i, rows]) * rms, 0.0, k * rms)
+    angle = np.clip(np.abs(z["angle"][:, rows]) * rms, 0.0, k * rms)
     # turned by angle about ``across`` (a unit vector orthogonal to it): cos(angle) axis + sin(angle) (across x axis)
-    new_axis = axis * np.cos(angle)[:, None] + np.cross(across, axis) * np.sin(angle)[:, None]
+    new_axis = axis * np.cos(angle)[:, :, None] + np.cross(across, axis) * np.sin(angle)[:, :, None]
     moved = grasp.positions + grasp.dome_radius * (new_axis - e)
-    moved = moved + _clip(z["dome"][i, rows], model.dome, model.dome / sq3, k)
-    moved = moved + _clip(z["kinematics"][i, rows], model.kinematics, model.kinematics / sq3, k)
-    forces = new_axis * np.where(has, size, 0.0)[:, None]
+    moved = moved + _clip(z["dome"][:, rows], model.dome, model.dome / sq3, k)
+    moved = moved + _clip(z["kinematics"][:, rows], model.kinematics, model.kinematics / sq3, k)
+    forces = new_axis * np.where(has, size, 0.0)[:, :, None]
     receivers = np.zeros((1, 3)) if grasp.receivers is None else np.asarray(grasp.receivers).reshape(-1, 3)
     turn_rms = math.radians(model.tracker_orientation_deg)
     for c, origin in enumerate(receivers):
-        w = _clip(z["turn"][i, c], turn_rms, turn_rms / sq3, k)
-        t = _clip(z["shift"][i, c], model.tracker_position, model.tracker_position / sq3, k)
-        moved = origin + _rotate(moved - origin, w) + t
+        w = _clip(z["turn"][:, c], turn_rms, turn_rms / sq3, k)
+        t = _clip(z["shift"][:, c], model.tracker_position, model.tracker_position / sq3, k)
+        moved = origin + _rotate(moved - origin, w) + t[:, None, :]
         new_axis = _rotate(new_axis, w)
         forces = _rotate(forces, w)
-    reference = grasp.reference + _clip(z["reference"][i], model.reference, model.reference / sq3, k)
-    mu = max(0.0, grasp.mu + float(_clip(z["mu"][i], model.dmu, model.dmu, k, vector=False)))
+    reference = grasp.reference + _clip(z["reference"], model.reference, model.reference / sq3, k)
+    mu = np.maximum(0.0, grasp.mu + _clip(z["mu"], model.dmu, model.dmu, k, vector=False))
     mags = None if grasp.magnitudes is None else np.where(has, size, 0.0)
-    axes = np.where(has[:, None], forces, new_axis) if grasp.magnitudes is not None else new_axis
+    axes = np.where(has[None, :, None], forces, new_axis) if grasp.magnitudes is not None else new_axis
     return moved, axes, mags, mu, reference
+
+
+def perturbed(
+    grasp: Grasp, model: ErrorModel, z: Mapping[str, Array], i: int
+) -> tuple[Array, Array, Array | None, float, Array]:
+    """Sample ``i`` of the draws ``z`` applied to ``grasp`` (``perturbed_all``'s row i):
+    (positions, axes, magnitudes, mu, reference)."""
+    positions, axes, mags, mu, reference = perturbed_all(grasp, model, {key: v[i : i + 1] for key, v in z.items()})
+    return positions[0], axes[0], None if mags is None else mags[0], float(mu[0]), reference[0]
 
 
 # ---------------------------------------------------------------------------- Monte Carlo
 
 
+@functools.lru_cache(maxsize=64)
 def quantile_rank(samples: int, q: float = 0.05, confidence: float = 0.95) -> int:
     """The largest r such that the r-th smallest of ``samples`` draws is at most the q quantile with
     ``confidence`` (P(Bin(samples, q) >= r) >= confidence); at least 1 (then, for fewer than 59
@@ -356,8 +396,10 @@ def quantile_rank(samples: int, q: float = 0.05, confidence: float = 0.95) -> in
     return r
 
 
+@functools.lru_cache(maxsize=1024)
 def wilson(successes: int, trials: int) -> tuple[float, float]:
-    """95 % Wilson score interval of a binomial proportion."""
+    """95 % Wilson score interval of a binomial proportion (kept: scipy takes about 0.5 ms, and a
+    block asks for the same few intervals again and again)."""
     ci = binomtest(successes, trials).proportion_ci(confidence_level=0.95, method="wilson")
     return float(ci.low), float(ci.high)
 
@@ -380,8 +422,7 @@ def summary(values: Array, closed: NDArray[np.bool_]) -> dict[str, float | int]:
 def monte_carlo(grasp: Grasp, model: ErrorModel, z: Mapping[str, Array]) -> dict[str, Any]:
     """``{"unit": {"q_lrw": summary, "q_lrw_sum": summary}, "measured": ... | None}`` over the
     ``model.samples`` perturbed grasps of the draws ``z`` (``Draws.get``)."""
-    samples = z["mu"].shape[0]
-    values = np.array([_values(grasp.quality(*perturbed(grasp, model, z, i))) for i in range(samples)])
+    values = _many(grasp, *perturbed_all(grasp, model, z))
     out: dict[str, Any] = {}
     for c, case in enumerate(CASES):
         if c == 1 and grasp.magnitudes is None:
@@ -395,10 +436,10 @@ def monte_carlo(grasp: Grasp, model: ErrorModel, z: Mapping[str, Array]) -> dict
 # ---------------------------------------------------------------------------- first order
 
 
-def _slopes(grasp: Grasp, base: Array, vary: Any, step: float) -> Array:
-    """(2, 2) slopes of (case, model) for one input moved by +-step; of each, the steeper side."""
-    up = _values(vary(step))[:, :2]
-    down = _values(vary(-step))[:, :2]
+def _slopes(base: Array, up: Array, down: Array, step: Array | float) -> Array:
+    """Slopes of (case, model) from values one step up and one step down (each (..., 2, 2), step
+    broadcast over the leading axes); of each, the steeper side."""
+    step = np.asarray(step, dtype=np.float64)[..., None, None]
     forward, backward = (up - base) / step, (base - down) / step
     return np.where(np.abs(forward) >= np.abs(backward), forward, backward)
 
@@ -417,26 +458,34 @@ def first_order(grasp: Grasp, model: ErrorModel, base: GraspQuality | None = Non
     force = _unit_rows(grasp.axes) * (np.asarray(grasp.magnitudes)[:, None] if grasp.magnitudes is not None else 1.0)
     force = np.where(has[:, None], force, _unit_rows(grasp.axes))  # no force: vary the unit axis
     size = np.linalg.norm(force, axis=1)
-    g_pos = np.zeros((n, 3, 2, 2))
-    g_force = np.zeros((n, 3, 2, 2))
     h_pos = 1e-6 * max(1.0, float(np.max(np.abs(grasp.positions))))
+    h_force = 1e-6 * size
+    h_mu = 1e-6 * max(grasp.mu, 1e-3)
+    # every variant in one batch: per (contact, axis) its position up, down, its force up, down;
+    # then mu up, down
+    count = 12 * n + 2
+    positions = np.repeat(grasp.positions[None], count, axis=0)
+    axes = np.repeat(np.asarray(grasp.axes, dtype=np.float64)[None], count, axis=0)
+    mags = None if grasp.magnitudes is None else np.repeat(np.asarray(grasp.magnitudes, np.float64)[None], count, 0)
+    mus = np.full(count, float(grasp.mu))
     for i in range(n):
         for d in range(3):
-
-            def at_pos(h: float, i: int = i, d: int = d) -> GraspQuality:
-                p = grasp.positions.copy()
-                p[i, d] += h
-                return grasp.quality(positions=p)
-
-            def at_force(h: float, i: int = i, d: int = d) -> GraspQuality:
-                f = force.copy()
-                f[i, d] += h
-                mags = None if grasp.magnitudes is None else np.where(has, np.linalg.norm(f, axis=1), 0.0)
-                return grasp.quality(axes=f, magnitudes=mags)
-
-            g_pos[i, d] = _slopes(grasp, b, at_pos, h_pos)
-            g_force[i, d] = _slopes(grasp, b, at_force, 1e-6 * size[i])
-    g_mu = _slopes(grasp, b, lambda h: grasp.quality(mu=grasp.mu + h), 1e-6 * max(grasp.mu, 1e-3))
+            v = 4 * (3 * i + d)
+            positions[v, i, d] += h_pos
+            positions[v + 1, i, d] += -h_pos
+            for r, h in ((v + 2, h_force[i]), (v + 3, -h_force[i])):
+                axes[r] = force
+                axes[r, i, d] += h
+                if mags is not None:
+                    mags[r] = np.where(has, np.linalg.norm(axes[r], axis=1), 0.0)
+    mus[-2] += h_mu
+    mus[-1] += -h_mu
+    reference = np.repeat(np.asarray(grasp.reference, dtype=np.float64).reshape(1, 3), count, axis=0)
+    values = _many(grasp, positions, axes, mags, mus, reference)[:, :, :2]
+    by_input = values[:-2].reshape(n, 3, 4, 2, 2)
+    g_pos = _slopes(b, by_input[:, :, 0], by_input[:, :, 1], h_pos)
+    g_force = _slopes(b, by_input[:, :, 2], by_input[:, :, 3], h_force[:, None])
+    g_mu = _slopes(b, values[-2], values[-1], h_mu)
     var = np.zeros((2, 2))
     e = force / size[:, None]
     across = np.eye(3)[None] - e[:, :, None] * e[:, None, :]  # (n, 3, 3) projection across e_i
@@ -544,6 +593,13 @@ class Decimated:
             self._thread.join(timeout)
 
     def _run(self, stop: Any) -> None:
+        import os
+        import threading
+
+        # Linux gives each thread its own nice value: on a busy host the blocks come later, the
+        # metrics' worker and the streams' threads keep their share of the CPU
+        with contextlib.suppress(OSError, AttributeError):
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), BAND_NICE)
         done: tuple[Grasp, ErrorModel, int, float] | None = None
         while not stop.is_set():
             job = self._job
