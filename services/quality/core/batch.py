@@ -16,7 +16,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import inner_hull
 from .jit import kernel
-from .lrw import RETRIED, SEARCHED_Q, SEARCHED_Q_SUM, VALUES, _core, wanted_bits
+from .lrw import RETRIED, SEARCHED_Q, SEARCHED_Q_SUM, VALUES, _core_in, wanted_bits
 from .tolerances import ZERO_FORCE_REL
 
 #: per-grasp status: scored; the input of this grasp is unusable (non-finite numbers, mu < 0 or
@@ -40,7 +40,9 @@ __all__ = [
 @kernel
 def _run(positions, axes, tangents, weights, counts, rows, mu, m, rho, reference, wanted, max_points, lo, hi, out):
     """Score grasps lo..hi-1 into ``out`` (B, 2, 4): q, q_sum, closed, fallbacks per case, and
-    ``counts`` becomes -1 for an unresolved grasp. rows[b, c]: case c is scored for grasp b."""
+    ``counts`` becomes -1 for an unresolved grasp. rows[b, c]: case c is scored for grasp b. One
+    hull workspace serves every grasp of the range (``inner_hull.workspace``)."""
+    work = inner_hull.workspace(max(max_points, 0))
     for b in range(lo, hi):
         k = counts[b]
         if k <= 0:
@@ -56,8 +58,8 @@ def _run(positions, axes, tangents, weights, counts, rows, mu, m, rho, reference
             if rows[b, c]:
                 w[a] = weights[b, c, :k]
                 a += 1
-        q, q_sum, closed, unresolved, fallbacks = _core(
-            np.ascontiguousarray(positions[b, :k]), np.ascontiguousarray(axes[b, :k]),
+        q, q_sum, closed, unresolved, fallbacks, work = _core_in(
+            work, np.ascontiguousarray(positions[b, :k]), np.ascontiguousarray(axes[b, :k]),
             np.ascontiguousarray(tangents[b, :k]), mu[b], m, rho, np.ascontiguousarray(reference[b]), w,
             max_points, wanted,
         )  # fmt: skip

@@ -127,43 +127,92 @@ def _orthogonalise(basis: np.ndarray, k: int, v: np.ndarray) -> float:
 
 @kernel
 def _pool(w: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, float]:
-    """Points of P to start from, (12 + n m, 6): the support points on the 12 signed axes, then
-    every primitive times its weight (the other summands hold the origin); and the least h seen."""
+    """Points of P to start from, (up to 12 + n m, 6): the support points on the 12 signed axes,
+    then every primitive times its weight (the other summands hold the origin); and the least h
+    seen.
+
+    With one summand (the union) an axis's support point is one of the primitives (times s_0), so
+    each point is kept only where it first appears: an axis's point when an earlier axis had the
+    same, a primitive when an axis holds it. ``_simplex`` picks the first of equal candidates, so
+    it picks the same points from fewer."""
     n, m = w.shape[0], w.shape[1]
     pool = np.empty((12 + n * m, 6))
     u = np.zeros(6)
     least = np.inf
+    single = n == 1 and s[0] > 0.0
+    held = np.zeros(m, np.bool_)  # with one summand: the primitives an axis's point holds
+    rows = 0
     for q in range(12):
         u[:] = 0.0
         u[q // 2] = 1.0 if q % 2 == 0 else -1.0
-        least = min(least, _support(u, w, s, pool[q]))
+        least = min(least, _support(u, w, s, pool[rows]))
+        if single:  # the primitive _support took: u.w_0j is exactly +-w_0j[q // 2]
+            top, pick = 0.0, -1
+            for j in range(m):
+                c = w[0, j, q // 2] if q % 2 == 0 else -w[0, j, q // 2]
+                if c > top:
+                    top, pick = c, j
+            if pick >= 0:
+                if held[pick]:
+                    continue
+                held[pick] = True
+        rows += 1
     for i in range(n):
         for j in range(m):
+            if single and held[j]:
+                continue
             for t in range(6):
-                pool[12 + i * m + j, t] = max(s[i], 0.0) * w[i, j, t]
-    return pool, least
+                pool[rows, t] = max(s[i], 0.0) * w[i, j, t]
+            rows += 1
+    return pool[:rows], least
 
 
 @kernel
 def _simplex(pool: np.ndarray, pts: np.ndarray, scale: float) -> bool:
     """pts[:7] = seven pool points spanning R^6 affinely, greedily: the longest, then each time the
-    one farthest from the affine span of those taken. False when the pool is (nearly) flat."""
+    one farthest from the affine span of those taken. False when the pool is (nearly) flat.
+
+    A candidate's distance is the norm ``_orthogonalise`` would give it, in the same operations and
+    order, so the picks are its own; but its first pass over the basis only grows by one row a
+    round, so that pass is kept per pool point (``part``) rather than redone, and the candidates
+    are neither stored nor normalised (only the pick is)."""
+    npool = pool.shape[0]
     basis = np.zeros((6, 6))
+    part = np.empty((npool, 6))  # each point minus pts[0], after the first pass over basis[:k - 1]
     x = np.empty(6)
     far, pick = -1.0, 0
-    for q in range(pool.shape[0]):
+    for q in range(npool):
         c = 0.0
         for t in range(6):
             c += pool[q, t] * pool[q, t]
         if c > far:
             far, pick = c, q
     pts[0] = pool[pick]
+    for q in range(npool):
+        for t in range(6):
+            part[q, t] = pool[q, t] - pts[0, t]
     for k in range(1, 7):
         far, pick = -1.0, 0
-        for q in range(pool.shape[0]):
+        last = k - 2  # the basis row new to this round's first pass (none in the first round)
+        for q in range(npool):
+            if last >= 0:
+                c = 0.0
+                for t in range(6):
+                    c += basis[last, t] * part[q, t]
+                for t in range(6):
+                    part[q, t] -= c * basis[last, t]
             for t in range(6):
-                x[t] = pool[q, t] - pts[0, t]
-            res = _orthogonalise(basis, k - 1, x)
+                x[t] = part[q, t]
+            for r in range(k - 1):  # the second pass
+                c = 0.0
+                for t in range(6):
+                    c += basis[r, t] * x[t]
+                for t in range(6):
+                    x[t] -= c * basis[r, t]
+            norm = 0.0
+            for t in range(6):
+                norm += x[t] * x[t]
+            res = np.sqrt(norm)
             if res > far:
                 far, pick = res, q
         if not far > SIMPLEX_REL * scale:
@@ -175,12 +224,15 @@ def _simplex(pool: np.ndarray, pts: np.ndarray, scale: float) -> bool:
     return True
 
 
-@kernel
-def _simplex_plane(pts: np.ndarray, verts: np.ndarray, other: int, out: np.ndarray) -> None:
-    """out = (n, d): the plane through the six points ``verts``, n pointing away from point other."""
-    basis = np.zeros((7, 6))  # (the last row is the search's scratch)
-    v = np.zeros(6)
-    for k in range(1, 6):
+@leaf
+def _simplex_plane(
+    pts: np.ndarray, verts: np.ndarray, other: int, out: np.ndarray, basis: np.ndarray, v: np.ndarray, first: int
+) -> None:
+    """out = (n, d): the plane through the six points ``verts``, n pointing away from point other.
+    basis (7, 6) and v (6,) are scratch (the last row of basis is the search's); basis[r] comes
+    from verts[r + 1] - verts[0] orthogonalised, and rows below ``first`` are taken as they are
+    (the caller's, from the same points)."""
+    for k in range(first + 1, 6):
         for t in range(6):
             v[t] = pts[verts[k], t] - pts[verts[0], t]
         _orthogonalise(basis, k - 1, v)
@@ -196,19 +248,38 @@ def _simplex_plane(pts: np.ndarray, verts: np.ndarray, other: int, out: np.ndarr
 
 
 @kernel
-def _new_hull(pts: np.ndarray, fit: float, cap: int):
-    """The hull of the simplex pts[:7], and whether its planes fit. The hull is a tuple of arrays
-    by facet: vertices fv (cap, 6); neighbours fn, fn[f, k] across the ridge opposite fv[f, k];
-    planes pl (cap, 7), outward unit normal and offset d (n.x <= d inside); alive; the stamp and
-    the verdict of the last visit (mark, seen); then scratch: the free slots, the search stack,
-    the visible facets, the horizon ridges (facet, k) (6 cap, 2)."""
+def _hull_arrays(cap: int):
+    """Room for a hull of ``cap`` facets (uninitialised; ``_start`` sets what is read). The hull
+    is a tuple of arrays by facet: vertices fv (cap, 6); neighbours fn, fn[f, k] across the ridge
+    opposite fv[f, k]; planes pl (cap, 7), outward unit normal and offset d (n.x <= d inside);
+    alive; the stamp and the verdict of the last visit (mark, seen); then scratch: the free slots,
+    the search stack, the visible facets, the horizon ridges (facet, k) (6 cap, 2), and the height
+    of the point being inserted above each facet of its visit (``_horizon`` computes it, ``_cone``
+    uses it); last, each facet's offset d again, +inf for a dead facet (``_nearest`` scans these
+    8 bytes a facet, not the planes). Only slots below the top are ever read, and each is set
+    when it is first used, so the arrays can serve one expansion after another without being
+    cleared."""
     fv = np.empty((cap, 6), np.int64)
     fn = np.empty((cap, 6), np.int64)
     pl = np.empty((cap, 7))
-    alive = np.zeros(cap, np.bool_)
-    mark = np.zeros(cap, np.int64)
-    seen = np.zeros(cap, np.bool_)
-    ok = True
+    alive = np.empty(cap, np.bool_)
+    mark = np.empty(cap, np.int64)
+    seen = np.empty(cap, np.bool_)
+    free, stack, visible = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.int64)
+    hor, heights, offsets = np.empty((6 * cap, 2), np.int64), np.empty(cap), np.empty(cap)
+    return (fv, fn, pl, alive, mark, seen, free, stack, visible, hor, heights, offsets)
+
+
+@kernel
+def _start(hull, pts: np.ndarray, fit: float) -> bool:
+    """Make ``hull`` (room for at least 7 facets) the hull of the simplex pts[:7], its top 7 and
+    none free; returns whether its planes fit.
+
+    Facet f holds every point but f, in order, and its plane's basis comes from its points less
+    its first. For f >= 1 the first f - 1 of those are points 1..f-1 whatever f is, so going
+    from f = 6 down to 1 each facet keeps the rows of the one before up to there (Gram-Schmidt
+    makes a row from the rows before it alone) and orthogonalises the rest."""
+    fv, fn, pl, alive, mark, offsets = hull[0], hull[1], hull[2], hull[3], hull[4], hull[11]
     for f in range(7):
         k = 0
         for v in range(7):
@@ -216,24 +287,46 @@ def _new_hull(pts: np.ndarray, fit: float, cap: int):
                 fv[f, k] = v
                 fn[f, k] = v  # the facet opposite vertex v
                 k += 1
-        _simplex_plane(pts, fv[f], f, pl[f])
-        ok &= _fits(pl, f, fv, pts, fit)
         alive[f] = True
-    free, stack, visible = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.int64)
-    return (fv, fn, pl, alive, mark, seen, free, stack, visible, np.empty((6 * cap, 2), np.int64)), ok
+        mark[f] = 0
+    basis = np.empty((7, 6))
+    scratch = np.empty(6)
+    ok = True
+    for f in range(6, -1, -1):
+        _simplex_plane(pts, fv[f], f, pl[f], basis, scratch, 0 if f == 6 or f == 0 else f - 1)
+        offsets[f] = pl[f, 6]
+        ok &= _fits(pl, f, fv, pts, fit)
+    return ok
+
+
+@kernel
+def _new_hull(pts: np.ndarray, fit: float, cap: int):
+    """The hull of the simplex pts[:7] in new arrays of ``cap`` facets (``_hull_arrays``), and
+    whether its planes fit."""
+    hull = _hull_arrays(cap)
+    return hull, _start(hull, pts, fit)
+
+
+@kernel
+def workspace(max_points: int):
+    """The arrays ``expand_in`` works in: room for max_points + 7 points, and a hull of 256 facets
+    (it grows as needed). Reusing them from one expansion to the next (the grasps of a batch, the
+    cases and GWS of one grasp) spares the allocations and, once grown, the growing."""
+    return np.empty((max_points + 7, 6)), _hull_arrays(256)
 
 
 @kernel
 def _grown(hull, size: int):
     """The hull's arrays with room for ``size`` facets."""
-    fv, fn, pl, alive, mark, seen, free, stack, visible, hor = hull
+    fv, fn, pl, alive, mark, seen, free, stack, visible, hor, heights, offsets = hull
     cap = fv.shape[0]
     alive, mark = _grow(alive, size), _grow(mark, size)
     alive[cap:] = False
     mark[cap:] = 0
     return (
         _grow(fv, size), _grow(fn, size), _grow(pl, size), alive, mark, _grow(seen, size),
-        _grow(free, size), _grow(stack, size), _grow(visible, size), _grow(hor, 6 * size),
+        _grow(free, size), _grow(stack, size), _grow(visible, size), _grow(hor, 6 * size), _grow(heights, size),
+        _grow(offsets, size),
     )  # fmt: skip
 
 
@@ -245,23 +338,27 @@ def _grow(a: np.ndarray, size: int) -> np.ndarray:
 
 
 @leaf
-def _nearest(pl: np.ndarray, alive: np.ndarray, top: int) -> int:
-    """The live facet with the least offset (nearest to the origin, or farthest beyond it)."""
+def _nearest(offsets: np.ndarray, top: int) -> int:
+    """The live facet with the least offset (nearest to the origin, or farthest beyond it), the
+    first of equals; -1 when none is below +inf (dead facets are)."""
     f, d = -1, np.inf
     for g in range(top):
-        if alive[g] and pl[g, 6] < d:
-            f, d = g, pl[g, 6]
+        if offsets[g] < d:
+            f, d = g, offsets[g]
     return f
 
 
 @leaf
 def _horizon(hull, f: int, x: np.ndarray, stamp: int, eps: float) -> tuple[int, int]:
     """Mark the facets that see x, from f (which does) over neighbours, into ``visible``, and the
-    ridges between them and the rest into ``hor``; returns how many of each."""
-    _fv, fn, pl, _alive, mark, seen, _free, stack, visible, hor = hull
+    ridges between them and the rest into ``hor``, and x's height above each facet visited into
+    ``heights``; returns how many of each."""
+    _fv, fn, pl, _alive, mark, seen, _free, stack, visible, hor, heights, _offsets = hull
     stack[0] = f
     mark[f] = stamp
     seen[f] = True
+    heights[f] = _height(pl, f, x)
+    x0, x1, x2, x3, x4, x5 = x[0], x[1], x[2], x[3], x[4], x[5]  # (kept in registers)
     sp, nv, nh = 1, 0, 0
     while sp > 0:
         sp -= 1
@@ -272,7 +369,15 @@ def _horizon(hull, f: int, x: np.ndarray, stamp: int, eps: float) -> tuple[int, 
             nb = fn[g, k]
             if mark[nb] != stamp:
                 mark[nb] = stamp
-                seen[nb] = _height(pl, nb, x) > eps
+                c = -pl[nb, 6]  # _height(pl, nb, x), term by term
+                c += pl[nb, 0] * x0
+                c += pl[nb, 1] * x1
+                c += pl[nb, 2] * x2
+                c += pl[nb, 3] * x3
+                c += pl[nb, 4] * x4
+                c += pl[nb, 5] * x5
+                heights[nb] = c
+                seen[nb] = c > eps
                 if seen[nb]:
                     stack[sp] = nb
                     sp += 1
@@ -286,9 +391,9 @@ def _horizon(hull, f: int, x: np.ndarray, stamp: int, eps: float) -> tuple[int, 
 @kernel
 def _cone(hull, counts: np.ndarray, nv: int, nh: int, new: int, pts: np.ndarray, fit: float) -> bool:
     """Replace the visible facets by the cone from point ``new`` over the horizon ridges.
-    counts = (top, free slots) of the facet arrays, updated. False when a check fails."""
-    fv, fn, pl, alive, mark, _seen, free, _stack, visible, hor = hull
-    x = pts[new]
+    counts = (top, free slots) of the facet arrays, updated. False when a check fails. The
+    heights of pts[new] are those ``_horizon`` left for the same point."""
+    fv, fn, pl, alive, mark, _seen, free, _stack, visible, hor, heights, offsets = hull
     slots = np.empty(nh, np.int64)
     for e in range(nh):
         g, k = hor[e, 0], hor[e, 1]
@@ -310,7 +415,7 @@ def _cone(hull, counts: np.ndarray, nv: int, nh: int, new: int, pts: np.ndarray,
         if back < 0:
             return False
         fn[nb, back] = slot
-        a, b = _height(pl, g, x), _height(pl, nb, x)
+        a, b = heights[g], heights[nb]
         norm = 0.0
         for t in range(7):
             pl[slot, t] = a * pl[nb, t] - b * pl[g, t]
@@ -325,28 +430,30 @@ def _cone(hull, counts: np.ndarray, nv: int, nh: int, new: int, pts: np.ndarray,
             return False
         alive[slot] = True
         mark[slot] = 0
+        offsets[slot] = pl[slot, 6]
     if not _link(fv, fn, hor, slots, nh):
         return False
     for e in range(nv):
         alive[visible[e]] = False
+        offsets[visible[e]] = np.inf
         free[counts[1]] = visible[e]
         counts[1] += 1
     return True
 
 
 @leaf
-def _sort4(a: int, b: int, c: int, d: int) -> tuple[int, int, int, int]:
-    if a > b:
-        a, b = b, a
-    if c > d:
-        c, d = d, c
-    if a > c:
-        a, c = c, a
-    if b > d:
-        b, d = d, b
-    if b > c:
-        b, c = c, b
-    return a, b, c, d
+def _sort5(a: int, b: int, c: int, d: int, e: int) -> tuple[int, int, int, int, int]:
+    """Five ints in increasing order (a sorting network of nine compare-exchanges)."""
+    a, b = min(a, b), max(a, b)
+    d, e = min(d, e), max(d, e)
+    c, e = min(c, e), max(c, e)
+    c, d = min(c, d), max(c, d)
+    a, d = min(a, d), max(a, d)
+    a, c = min(a, c), max(a, c)
+    b, e = min(b, e), max(b, e)
+    b, d = min(b, d), max(b, d)
+    b, c = min(b, c), max(b, c)
+    return a, b, c, d, e
 
 
 @kernel
@@ -354,40 +461,69 @@ def _link(fv: np.ndarray, fn: np.ndarray, hor: np.ndarray, slots: np.ndarray, nh
     """Connect the new facets among themselves: the ridge of new facet e opposite its vertex j
     (other than the new point) is shared with the one new facet that holds the same four horizon
     vertices, found in a hash table. False when the horizon does not close (a 4-face not shared
-    by exactly two new facets)."""
+    by exactly two new facets).
+
+    A 4-face's key stands for its four vertex indices: while every new facet's five horizon
+    vertices are distinct and below 64, a bit mask (those five, less one); otherwise the four in
+    increasing order, packed, plus 1 (the five sorted once, each carrying its place j as
+    vertex * 8 + j). Neither is ever 0, which marks an empty entry; an entry holds its key and
+    6 e + j beside it (one load for both), or -1 once matched. The table is kept at most a third
+    full, so probes are short."""
     size, bits = 16, 4
-    while size < 4 * nh:
+    while size < 8 * nh:
         size, bits = 2 * size, bits + 1
-    table = np.full(size, -1, np.int64)  # -1 empty, -2 matched, else 6 e + j
-    keys = np.empty(size, np.int64)
-    four = np.empty(4, np.int64)
+    table = np.zeros((size, 2), np.int64)
+    five = np.empty(5, np.int64)
+    quads = np.empty(5, np.int64)  # the keys of one new facet's five 4-faces
+    places = np.empty(5, np.int64)  # and the places j of the vertices they leave out
+    ridges = np.empty(nh, np.int64)  # the bit masks of the horizon vertices
+    narrow = True
+    for e in range(nh):
+        slot, k = slots[e], hor[e, 1]
+        ridge = 0
+        for j in range(6):
+            if j != k:
+                v = fv[slot, j]
+                narrow &= v < 64 and (ridge >> (v & 63)) & 1 == 0
+                ridge |= 1 << (v & 63)
+        ridges[e] = ridge
     pending = 0
     for e in range(nh):
         slot, k = slots[e], hor[e, 1]
-        for j in range(6):
-            if j == k:
-                continue
-            c = 0
-            for r in range(6):
-                if r != j and r != k:
-                    four[c] = fv[slot, r]
+        c = 0
+        if narrow:
+            ridge = ridges[e]
+            for j in range(6):
+                if j != k:
+                    quads[c], places[c] = ridge ^ (1 << fv[slot, j]), j
                     c += 1
-            a, b, cc, d = _sort4(four[0], four[1], four[2], four[3])
-            key = (((((a << _KEY_BITS) + b) << _KEY_BITS) + cc) << _KEY_BITS) + d
+        else:
+            for j in range(6):
+                if j != k:
+                    five[c] = fv[slot, j] * 8 + j
+                    c += 1
+            five[0], five[1], five[2], five[3], five[4] = _sort5(five[0], five[1], five[2], five[3], five[4])
+            for drop in range(5):
+                key = 0
+                for r in range(5):
+                    if r != drop:
+                        key = (key << _KEY_BITS) + (five[r] >> 3)
+                quads[drop], places[drop] = key + 1, five[drop] & 7
+        for q in range(5):
+            key, j = quads[q], places[q]
             h = (np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(64 - bits)  # Fibonacci hashing
-            while table[h] != -1 and keys[h] != key:
+            while table[h, 0] != key and table[h, 0] != 0:
                 h = (h + np.uint64(1)) & np.uint64(size - 1)
-            if table[h] == -1:
-                table[h] = 6 * e + j
-                keys[h] = key
+            if table[h, 0] == 0:
+                table[h, 0], table[h, 1] = key, 6 * e + j
                 pending += 1
-            elif table[h] == -2:
+            elif table[h, 1] < 0:
                 return False  # a third facet on the same four vertices
             else:
-                eo, jo = table[h] // 6, table[h] % 6
+                eo, jo = table[h, 1] // 6, table[h, 1] % 6
                 fn[slot, j] = slots[eo]
                 fn[slots[eo], jo] = slot
-                table[h] = -2
+                table[h, 1] = -1
                 pending -= 1
     return pending == 0
 
@@ -423,10 +559,18 @@ def _scale(w: np.ndarray, s: np.ndarray) -> float:
 def expand(
     w: np.ndarray, s: np.ndarray, threshold: float, max_points: int, eps_rel: float = EPS_REL
 ) -> tuple[int, float, int]:
+    """``expand_in`` in a workspace of its own."""
+    status, value, npts, _ = expand_in(workspace(max_points), w, s, threshold, max_points, eps_rel)
+    return status, value, npts
+
+
+@kernel
+def expand_in(work, w: np.ndarray, s: np.ndarray, threshold: float, max_points: int, eps_rel: float):
     """Q of the GWS whose support function is sum_i s_i max(0, max_j u.w_ij).
 
     Parameters
     ----------
+    work : a ``workspace``; its arrays are overwritten (each expansion starts afresh).
     w : (n, m, 6) primitive wrenches (for the union GWS: (1, N, 6), the scaled primitives).
     s : (n,) weights >= 0.
     threshold : force closure needs Q above this.
@@ -436,23 +580,25 @@ def expand(
 
     Returns
     -------
-    (status, value, points): DONE and value = Q (> threshold); OPEN and value = an h(u) <=
-    threshold (the origin is not strictly inside); FAILED (use the search). points: those used.
+    (status, value, points, work): DONE and value = Q (> threshold); OPEN and value = an h(u) <=
+    threshold (the origin is not strictly inside); FAILED (use the search). points: those used;
+    work: the workspace, with the hull's arrays as grown (pass it to the next expansion).
     """
+    pts, hull = work
+    if pts.shape[0] < max_points + 7:
+        pts = np.empty((max_points + 7, 6))
     scale = _scale(w, s)
     if not scale > 0.0:
-        return OPEN, 0.0, 0
+        return OPEN, 0.0, 0, (pts, hull)
     eps = eps_rel * scale
     fit = FIT_REL * scale
     pool, best = _pool(w, s)
     if best <= threshold:
-        return OPEN, best, 0
-    pts = np.empty((max_points + 7, 6))
+        return OPEN, best, 0, (pts, hull)
     if not _simplex(pool, pts, scale):
-        return FAILED, best, 0
-    hull, ok = _new_hull(pts, fit, 256)
-    if not ok:
-        return FAILED, best, 0
+        return FAILED, best, 0, (pts, hull)
+    if not _start(hull, pts, fit):
+        return FAILED, best, 0, (pts, hull)
     npts = 7
     counts = np.array([7, 0])  # facet slots used, free slots
     stamp = 7  # of the visits in _horizon, one per step
@@ -460,36 +606,36 @@ def expand(
     u = np.empty(6)
     x = np.empty(6)
     while True:
-        f = _nearest(hull[2], hull[3], counts[0])
+        f = _nearest(hull[11], counts[0])
         if f < 0:
-            return FAILED, best, npts
+            return FAILED, best, npts, (pts, hull)
         d = hull[2][f, 6]
         u[:] = hull[2][f, :6]
         h = _support(u, w, s, x)
         best = min(best, h)
         if best <= threshold:
-            return OPEN, best, npts
+            return OPEN, best, npts, (pts, hull)
         if h - d <= max(STOP_REL * h, eps):
-            return DONE, best, npts
+            return DONE, best, npts, (pts, hull)
         if not _height(hull[2], f, x) > eps:
-            return FAILED, best, npts  # no progress: h and the height disagree beyond rounding
+            return FAILED, best, npts, (pts, hull)  # no progress: h and the height disagree beyond rounding
         new = _find(pts, npts, x, eps)
         if new < 0:
-            if npts == pts.shape[0]:
-                return FAILED, best, npts
+            if npts == max_points + 7:
+                return FAILED, best, npts, (pts, hull)
             pts[npts] = x
             new = npts
             npts += 1
         else:  # a point of S above a facet: repair (module docstring)
             repairs += 1
             if repairs > MAX_REPAIRS:
-                return FAILED, best, npts
+                return FAILED, best, npts, (pts, hull)
         stamp += 1
         nv, nh = _horizon(hull, f, pts[new], stamp, eps)
         cap = hull[0].shape[0]
         if counts[1] + cap - counts[0] < nh:
             if counts[0] + nh > MAX_FACETS:
-                return FAILED, best, npts
+                return FAILED, best, npts, (pts, hull)
             hull = _grown(hull, max(2 * cap, counts[0] + nh))
         if not _cone(hull, counts, nv, nh, new, pts, fit):
-            return FAILED, best, npts
+            return FAILED, best, npts, (pts, hull)

@@ -212,21 +212,32 @@ def _union_points(wrenches: Array, scales: Array) -> Array:
 
 
 @kernel
-def _hull(w, s, threshold, max_points, fallbacks, c):
-    """``inner_hull.expand``, retried once at ``inner_hull.RETRY_EPS_REL`` when it fails (marking ``RETRIED``
-    in fallbacks[c]): the retry costs what the first try did, the search it spares up to
-    (2m)^(n-2) times more. max_points 0: FAILED at once (the search alone)."""
+def _hull(work, w, s, threshold, max_points, fallbacks, c):
+    """``inner_hull.expand_in`` in the workspace ``work``, retried once at ``inner_hull.RETRY_EPS_REL``
+    when it fails (marking ``RETRIED`` in fallbacks[c]): the retry costs what the first try did,
+    the search it spares up to (2m)^(n-2) times more. max_points 0: FAILED at once (the search
+    alone). Returns the status, the value and the workspace (grown, for the next expansion)."""
     if max_points <= 0:
-        return inner_hull.FAILED, 0.0
-    status, value, _ = inner_hull.expand(w, s, threshold, max_points, inner_hull.EPS_REL)
+        return inner_hull.FAILED, 0.0, work
+    status, value, _, work = inner_hull.expand_in(work, w, s, threshold, max_points, inner_hull.EPS_REL)
     if status == inner_hull.FAILED:
         fallbacks[c] |= RETRIED
-        status, value, _ = inner_hull.expand(w, s, threshold, max_points, inner_hull.RETRY_EPS_REL)
-    return status, value
+        status, value, _, work = inner_hull.expand_in(work, w, s, threshold, max_points, inner_hull.RETRY_EPS_REL)
+    return status, value, work
 
 
 @kernel
 def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points, wanted):
+    """``_core_in`` in a workspace of its own: the same values, without the workspace."""
+    q, q_sum, closed, unresolved, fallbacks, _ = _core_in(
+        inner_hull.workspace(max(max_points, 0)), positions, axes, tangents, mu, m, rho, reference, weights,
+        max_points, wanted,
+    )  # fmt: skip
+    return q, q_sum, closed, unresolved, fallbacks
+
+
+@kernel
+def _core_in(work, positions, axes, tangents, mu, m, rho, reference, weights, max_points, wanted):
     """Q_LRW, Q'_LRW, force closure, "unresolved" and the fallbacks used of every case (rows of
     weights (C, n), s_i >= 0), for the values in ``wanted`` (bits ``WANT_Q``, ``WANT_Q_SUM``; a
     value not asked for is NaN).
@@ -243,6 +254,9 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points,
     Without ``WANT_Q`` the union decides force closure (its Q' > the same threshold) and the
     Minkowski sum is not touched unless the union's hull fails. Q' >= Q / n, so the decisions
     differ only where Q is within n times the threshold (1e-9 of the scale).
+
+    ``work`` is an ``inner_hull.workspace`` that every expansion here uses in turn; it is returned
+    last (grown, for the next grasp), after the values.
     """
     frames = frames_of(axes, tangents)
     forces = forces_of(frames, mu, m)
@@ -274,8 +288,8 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points,
             top = max(top, weights[c, i])
         threshold[c] = FORCE_CLOSURE_REL * top * largest
         if not wanted & WANT_Q:  # Q' only: the union decides force closure (see above)
-            status, value = _hull(
-                _union_points(wrenches, weights[c]), np.ones(1), threshold[c], max_points, fallbacks, c
+            status, value, work = _hull(
+                work, _union_points(wrenches, weights[c]), np.ones(1), threshold[c], max_points, fallbacks, c
             )
             union[c] = 1 if status == inner_hull.DONE else 2
             if status == inner_hull.DONE:
@@ -284,7 +298,7 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points,
             if status == inner_hull.OPEN:
                 continue
         if hull_first:
-            status, value = _hull(wrenches, weights[c], threshold[c], max_points, fallbacks, c)
+            status, value, work = _hull(work, wrenches, weights[c], threshold[c], max_points, fallbacks, c)
             if status == inner_hull.DONE:
                 closed[c], q[c] = True, value
                 continue
@@ -312,7 +326,9 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points,
             continue
         status, value = inner_hull.FAILED, 0.0
         if union[c] == 0:  # the hull is the faster for the union at every size measured
-            status, value = _hull(_union_points(wrenches, weights[c]), np.ones(1), 0.0, max_points, fallbacks, c)
+            status, value, work = _hull(
+                work, _union_points(wrenches, weights[c]), np.ones(1), 0.0, max_points, fallbacks, c
+            )
         if status == inner_hull.DONE:
             q_sum[c] = value
         elif n > SEARCH_MAX_CONTACTS:
@@ -329,7 +345,7 @@ def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points,
         q[:] = np.nan
     if not wanted & WANT_Q_SUM:
         q_sum[:] = np.nan
-    return q, q_sum, closed, unresolved, fallbacks
+    return q, q_sum, closed, unresolved, fallbacks, work
 
 
 # ---------------------------------------------------------------------------- entry point
