@@ -30,8 +30,8 @@ def test_cache_dir_changes_with_any_source_and_only_with_sources(tmp_path: Path)
 
 
 def test_warm_up_compiles_every_path_the_service_takes() -> None:
-    """In a fresh process, after warm_up(), scoring sets from moving joints and pose and answering
-    an evaluate request with measures compile nothing more (a path left out would stall the
+    """In a fresh process, after warm_up(), scoring sets from moving joints and pose, a block of the
+    uncertainty band and answering an evaluate request with measures compile nothing more (a path left out would stall the
     first sets of a service for a second or more)."""
     import subprocess
     import sys
@@ -63,6 +63,10 @@ assert all(m is not None and m["unit"]["force_closure"] for m in scored), scored
 found = [{"position": c["position"], "force": c["force"]} for c in scored[-1]["contacts"]]
 grasp = {"mu": 0.4, "edges": 6, "contacts": found}
 evaluate({**grasp, "measures": ["sigma_min", "isotropy"]})
+from services.quality.core.uncertainty import Draws, ErrorModel, band, grasp_of_arrays
+block = grasp_of_arrays([c["position"] for c in found], [c["force"] for c in found], 0.4, 6, 1.0, np.zeros(3))
+block.slots = np.array([0, 1, 3])  # as the pipeline gives them (a finger's row of the draws)
+band(block, ErrorModel(), Draws().get(59, 4, 1, 1.0))  # the band's thread, as the service runs it
 after = signatures()
 assert len(before) > 10, before
 new = {k: after[k] - before.get(k, 0) for k in after if after[k] != before.get(k, 0)}
