@@ -31,8 +31,8 @@ def test_cache_dir_changes_with_any_source_and_only_with_sources(tmp_path: Path)
 
 def test_warm_up_compiles_every_path_the_service_takes() -> None:
     """In a fresh process, after warm_up(), scoring sets from moving joints and pose, a block of the
-    uncertainty band and answering an evaluate request with measures compile nothing more (a path left out would stall the
-    first sets of a service for a second or more)."""
+    uncertainty band and answering an evaluate request with measures compile nothing more (a path
+    left out would stall the first sets of a service for a second or more)."""
     import subprocess
     import sys
 

@@ -18,8 +18,9 @@ from .core.uncertainty import Draws, ErrorModel, band, grasp_of_arrays
 def warm_up() -> float:
     """Run every compiled path the quality service takes once: score one small grasp (both cases,
     and through ``evaluate`` with the extra measures), a small block of the uncertainty band (its
-    batch kernel), and place the fingertip sensors; returns the seconds it took. A path left out would be compiled in the middle of the first sets (a pipeline
-    bench run showed a second with no metrics, twice, when the sensor frames were)."""
+    batch kernel), and place the fingertip sensors; returns the seconds it took. A path left out
+    would be compiled in the middle of the first sets (a pipeline bench run showed a second with
+    no metrics, twice, when the sensor frames were)."""
     start = time.monotonic()
     positions = np.array([[0.05, 0.0, 0.0], [-0.025, 0.043, 0.0], [-0.025, -0.043, 0.0]])
     grasp_quality(positions, -positions, 0.5, 6, magnitudes=np.ones(3))
