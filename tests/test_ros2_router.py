@@ -108,6 +108,7 @@ def test_secured_router_gives_ros_keys_to_the_ros2_role_only(tmp_path: Path) -> 
         (("--no-auth",), "--no-auth: a router's setting, only with --router"),
         (("--secrets", "/tmp/x"), "--secrets: a router's setting, only with --router"),
         (("--router", "--listen", "nonsense"), "--connect/--listen: 'nonsense' is not an endpoint"),
+        (("--router", "--mode", "client"), "--mode client: --router makes the bridge a router"),
     ],
 )
 def test_router_flags_without_router_are_one_sentence(args: tuple[str, ...], says: str) -> None:

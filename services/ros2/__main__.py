@@ -195,6 +195,8 @@ def build_config(args: argparse.Namespace) -> Ros2Config:
 def hosted_router(args: argparse.Namespace, rig: str) -> Any:
     """The Zenoh options of ``--router``: ``graspq router``'s (a router, listening on --listen or
     DEFAULT_LISTEN, connecting only where told), with its login and access control."""
+    if args.mode not in (None, "router"):
+        raise ValueError(f"--mode {args.mode}: --router makes the bridge a router")
     args.rig, args.options, args.tls = rig, zenoh_options(args, router=True), tls_of(args)
     options = args.options
     try:
