@@ -13,7 +13,7 @@ from common.kinematics import HandModel, mounts_from_config
 from common.messages import FINGERS
 from common.router import add_security_args, router_settings, tls_of
 from common.service import add_common_args, common_config, parse_or_exit, run
-from common.session import DEFAULT_LISTEN, zenoh_options
+from common.session import DEFAULT_LISTEN, ZenohOptions, zenoh_options
 from common.settings import load_yaml, whole_number
 from services.ros2.bridge import TIMESTAMPING, Frames, HandGeometry, InMap, Ros2Config
 from services.ros2.bridge import main as run_bridge
@@ -192,7 +192,7 @@ def build_config(args: argparse.Namespace) -> Ros2Config:
     return config.validate()
 
 
-def hosted_router(args: argparse.Namespace, rig: str) -> Any:
+def hosted_router(args: argparse.Namespace, rig: str) -> ZenohOptions:
     """The Zenoh options of ``--router``: ``graspq router``'s (a router, listening on --listen or
     DEFAULT_LISTEN, connecting only where told), with its login and access control."""
     if args.mode not in (None, "router"):
