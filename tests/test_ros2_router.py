@@ -4,7 +4,6 @@ access control, so graspq's samples reach ROS without a second hop (docs/ros2.md
 from __future__ import annotations
 
 import contextlib
-import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -13,31 +12,18 @@ import zenoh
 
 from common import security
 from common.messages import Forces
-from common.session import SessionError, ZenohOptions, open_session
+from common.session import SessionError
 from services.ros2 import codec
 from tests.helpers import Proc, client, free_port, port_open, query_map, wait_for
+from tests.test_ros2_bridge import DDS, Collector
 from tests.test_ros2_format import independent
+from tests.test_security import login
 
 pytestmark = [pytest.mark.core, pytest.mark.timeout(120)]
 RIG = "hosted"
 FORCES = f"graspq/{RIG}/tactile/forces"
-INDEX = f"0/graspq/{RIG}/tactile/index/wrench/geometry_msgs::msg::dds_::WrenchStamped_/"
-
-
-class Inbox:
-    """Payloads a subscriber received, by key."""
-
-    def __init__(self) -> None:
-        self.got: list[tuple[str, bytes]] = []
-        self.lock = threading.Lock()
-
-    def __call__(self, sample: zenoh.Sample) -> None:
-        with self.lock:
-            self.got.append((str(sample.key_expr), sample.payload.to_bytes()))
-
-    def on(self, prefix: str) -> list[bytes]:
-        with self.lock:
-            return [p for k, p in self.got if k.startswith(prefix)]
+INDEX = f"0/graspq/{RIG}/tactile/index/wrench/{DDS[codec.WRENCH_STAMPED]}/{codec.type_hash(codec.WRENCH_STAMPED)}"
+ROS_SIDE = f"0/graspq/{RIG}/**"
 
 
 @contextlib.contextmanager
@@ -51,31 +37,27 @@ def hosted(*args: str) -> Iterator[tuple[Proc, str]]:
         yield proc, endpoint
 
 
-def login(endpoint: str, config: Path | None) -> zenoh.Session:
-    return open_session(ZenohOptions(mode="client", connect=[endpoint], config_file=str(config) if config else None))
+def send_until(session: zenoh.Session, got: Collector, force: list[float]) -> bytes:
+    """Publish forces until the subscriber's declaration has reached the bridge and one arrived;
+    the first WrenchStamped payload."""
 
-
-def send_until(session: zenoh.Session, inbox: Inbox, force: list[float]) -> list[bytes]:
-    """Publish forces until the subscriber's declaration has reached the bridge and one arrived."""
-
-    def sent() -> list[bytes]:
+    def sent() -> list[tuple[bytes, bytes | None]]:
         session.put(FORCES, Forces(1000.0, 0, {"index": force}).encode())
-        return inbox.on(INDEX)
+        return got.on(INDEX)
 
-    return wait_for(sent, timeout=20, step=0.1)
+    return bytes(wait_for(sent, timeout=20, step=0.1)[0][0])
 
 
 def test_open_router_bridges_to_ros_and_answers_its_status() -> None:
     with hosted("--no-auth") as (proc, endpoint):
         with client(endpoint) as device, client(endpoint) as node:
-            inbox = Inbox()
-            sub = node.declare_subscriber(f"0/graspq/{RIG}/**", inbox)
-            wrench = independent(codec.WRENCH_STAMPED, send_until(device, inbox, [0.25, -0.5, 3.0])[0])
+            got = Collector(node, ROS_SIDE)
+            wrench = independent(codec.WRENCH_STAMPED, send_until(device, got, [0.25, -0.5, 3.0]))
             assert (wrench.wrench.force.x, wrench.wrench.force.z) == (0.25, 3.0)
             assert wrench.header.frame_id == "index_sensor"
             status = wait_for(lambda: query_map(node, f"graspq/{RIG}/ros2/status", timeout=1.0), 10)[0]
             assert status["state"] == "running" and status["ros2"]["node"] == "graspq_bridge"
-            sub.undeclare()
+            got.sub.undeclare()
         assert proc.stop() == 0
         assert "--no-auth: no login and no access control" in proc.output()
 
@@ -92,14 +74,12 @@ def test_secured_router_gives_ros_keys_to_the_ros2_role_only(tmp_path: Path) -> 
             login(endpoint, creds.config("ros2")) as node,
             login(endpoint, creds.config("viewer")) as viewer,
         ):
-            on_node, on_viewer = Inbox(), Inbox()
-            subs = [node.declare_subscriber(f"0/graspq/{RIG}/**", on_node),
-                    viewer.declare_subscriber(f"0/graspq/{RIG}/**", on_viewer)]  # fmt: skip
-            wrench = independent(codec.WRENCH_STAMPED, send_until(device, on_node, [0.0, 0.0, 1.5])[0])
+            on_node, on_viewer = Collector(node, ROS_SIDE), Collector(viewer, ROS_SIDE)
+            wrench = independent(codec.WRENCH_STAMPED, send_until(device, on_node, [0.0, 0.0, 1.5]))
             assert wrench.wrench.force.z == 1.5
-            assert on_viewer.on("0/") == []  # the ROS side is the ros2 role's alone
-            for sub in subs:
-                sub.undeclare()
+            assert on_viewer.samples == []  # the ROS side is the ros2 role's alone
+            for got in (on_node, on_viewer):
+                got.sub.undeclare()
 
 
 @pytest.mark.parametrize(

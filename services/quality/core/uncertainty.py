@@ -24,6 +24,8 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
+import os
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, fields, replace
@@ -583,8 +585,6 @@ class Decimated:
         return {**block, "age": now - block["stamp"]}
 
     def start(self, stop: Any) -> None:
-        import threading
-
         self._thread = threading.Thread(target=self._run, args=(stop,), name="quality-band", daemon=True)
         self._thread.start()
 
@@ -593,9 +593,6 @@ class Decimated:
             self._thread.join(timeout)
 
     def _run(self, stop: Any) -> None:
-        import os
-        import threading
-
         # Linux gives each thread its own nice value: on a busy host the blocks come later, the
         # metrics' worker and the streams' threads keep their share of the CPU
         with contextlib.suppress(OSError, AttributeError):
