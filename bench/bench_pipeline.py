@@ -67,10 +67,14 @@ def main() -> int:
             samples: list[tuple[float, float, float, float, float]] = []
             lock = threading.Lock()
 
+            blocks: dict[int, float] = {}  # the Monte Carlo blocks seen: seq -> their age when first seen
+
             def on_metrics(m: dict) -> None:
                 with lock:
                     row = (time.time(), m["stamp"], m["compute_time"], m["unit"]["force_closure"], m["age"]["set"])
                     samples.append(row)
+                    if "mc" in m:
+                        blocks.setdefault(m["mc"]["seq"], m["mc"]["age"])
 
             raw: list[float] = []
 
@@ -127,6 +131,14 @@ def main() -> int:
     second = np.minimum((stamps[1:] - stamps[0]).astype(int), int(DURATION) - 1)
     per_second = np.bincount(second, weights=missed, minlength=int(DURATION)).astype(int)
     print(f"pipeline: force samples without metrics, by second of the run: {per_second.tolist()}")
+    if blocks:
+        ages = np.array(list(blocks.values())) * 1e3
+        print(
+            f"pipeline: Monte Carlo blocks {len(blocks)} = {len(blocks) / span:.1f} Hz, "
+            f"their age when first published p50 {np.median(ages):.0f} ms, max {ages.max():.0f} ms"
+        )
+    else:
+        print("pipeline: no Monte Carlo block (the band is off)")
     print(f"pipeline: quality service memory {rss_start:.0f} MiB at start, {rss_end:.0f} MiB after the run")
     print(f"pipeline: quality service CPU {100 * cpu_share:.0f} % of one core, from the first sample to the end")
     counters = status["counters"]

@@ -21,10 +21,12 @@ from common.kinematics import LOWER, UPPER, HandModel, SensorMount, adapter_moun
 from common.messages import FINGERS
 from common.shapes import Shape
 from services.calibrate import fit
+from services.calibrate.link import pressed_of
 from services.world.physics import ContactWorld
 from services.world.rig import NICE
-from services.world.scenario import PROBE_RADIUS, SceneObject
+from services.world.scenario import PROBE, PROBE_RADIUS, SceneObject
 from services.world.scenario import load as load_scenario
+from services.world.world import World
 from tests.helpers import ROOT, Proc, free_port, start_router, wait_for
 
 pytestmark = pytest.mark.core  # scores grasps: needs the compiled core (conftest)
@@ -119,6 +121,38 @@ def test_adapter_mounts_follow_the_published_xacro_chain() -> None:
     assert isinstance(thumb, SensorMount)
 
 
+def test_a_press_on_the_back_of_a_fingertip_is_no_press() -> None:
+    """The world's DAQ reads nothing for a load on the back of a fingertip (outside the dome); its
+    truth lists that contact as not sensed, and calibrate's link counts it as no press, so a
+    simulated press that lands there fails at once rather than being waited for as a lag."""
+    scenario = load_scenario(None)
+    world = World(scenario)
+    try:
+        q = np.zeros(16)
+        world.hand.set_positions(q)
+        # the joints held where they are, the world's own contact step on each physics step
+        world.hand.set_joint_blocker(lambda old, new: (world._contact_step(old, old), old)[1])
+        sensor = world.physics.hand.sensor_frames(q, scenario.mounts)[FINGERS.index("index")]
+        reach = scenario.dome_radius + PROBE_RADIUS - 0.0003
+        seen = {}
+        for side, z in (("front", 1.0), ("back", -1.0)):
+            pose = np.eye(4)
+            pose[:3, 3] = sensor[:3, 3] + reach * (sensor[:3, :3] @ np.array([0.0, 0.0, z]))
+            world.place(PROBE, pose)
+            wait_for(lambda: any(c["finger"] == "index" for c in world.truth()["contacts"]), timeout=5)
+            seen[side] = next(c for c in world.truth()["contacts"] if c["finger"] == "index")
+            assert np.linalg.norm(seen[side]["force"]) > 0.1, side  # the world presses either way
+            loads = world.tactile.forces()["index"]
+            assert (np.linalg.norm(loads) > 0.1) == (side == "front"), (side, loads)
+            world.place(None, None)
+        assert seen["front"]["sensed"] and not seen["back"]["sensed"]
+        assert pressed_of({"contacts": [seen["front"]]})["index"] > 0.1
+        assert pressed_of({"contacts": [seen["back"]]}) == {}
+        assert pressed_of({"contacts": [{k: v for k, v in seen["back"].items() if k != "sensed"}]})  # older worlds
+    finally:
+        world.close()
+
+
 # ---------------------------------------------------------------- end to end, as a user runs it
 
 
@@ -159,13 +193,21 @@ def adapter_rig(tmp_path: Path) -> Iterator[tuple[str, Path, Path]]:
             proc.stop()
 
 
+#: the end-to-end run presses two fingers, one of each kinematic chain (a long finger and the
+#: thumb): every finger's fit is checked above against the world's contact physics, and a press
+#: takes the rig seconds (all four took four minutes of the suite)
+PRESSED = ("index", "thumb")
+
+
 @pytest.mark.timeout(900)
 def test_calibrate_all_writes_the_simulators_true_mounts(adapter_rig: tuple[str, Path, Path]) -> None:
+    """``calibrate all --sim --fingers index,thumb``: the pressed fingers get the simulator's true
+    mounts and their signs; the others keep the mounts they had."""
     endpoint, quality, tmp = adapter_rig
     out = tmp / "out"
     run = subprocess.run(
         [sys.executable, "-m", "common.cli", "calibrate", "all", "--sim", "--rig", "cal", "--connect", endpoint,
-         "--quality-config", str(quality), "--out", str(out)],
+         "--quality-config", str(quality), "--out", str(out), "--fingers", ",".join(PRESSED)],
         cwd=ROOT, capture_output=True, text=True, timeout=840,
     )  # fmt: skip
     assert run.returncode == 0, run.stdout + run.stderr
@@ -173,7 +215,11 @@ def test_calibrate_all_writes_the_simulators_true_mounts(adapter_rig: tuple[str,
     written = yaml.safe_load((out / "quality.yaml").read_text())["contact"]
     for finger in FINGERS:
         got = SensorMount(tuple(written["mounts"][finger]["xyz"]), tuple(written["mounts"][finger]["rpy"]))
-        moved, turned = fit.mount_difference(got, TRUE[finger])
-        assert moved < 0.001, (finger, moved)
-        assert turned < 5.0, (finger, turned)
-    assert yaml.safe_load((out / "tactile.yaml").read_text())["tactile"]["sign"] == {f: -1 for f in FINGERS}
+        if finger in PRESSED:
+            moved, turned = fit.mount_difference(got, TRUE[finger])
+            assert moved < 0.001, (finger, moved)
+            assert turned < 5.0, (finger, turned)
+        else:
+            moved, turned = fit.mount_difference(got, default_mounts()[finger])
+            assert moved < 1e-5 and turned < 1e-2, (finger, moved, turned)  # as configured (rounded)
+    assert yaml.safe_load((out / "tactile.yaml").read_text())["tactile"]["sign"] == {f: -1 for f in PRESSED}

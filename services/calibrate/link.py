@@ -32,6 +32,22 @@ class RigError(LinkError):
     """The rig did not answer or did not deliver what a step needs; the text says what to check."""
 
 
+def pressed_of(truth: dict[str, Any]) -> dict[str, float]:
+    """Each finger's press on the probe (N) in a ``sim/truth`` map: its last sensed contact, as
+    the world's DAQ reads it.
+    A load the dome does not sense (``sensed: false``, on the back of the fingertip) is no press:
+    the probe goes on towards the dome, and a press that lands there is not waited for as a
+    lagging tactile stream."""
+    contacts = truth.get("contacts")
+    pressed: dict[str, float] = {}
+    for c in contacts if isinstance(contacts, list) else []:
+        if not isinstance(c, dict) or c.get("sensed", True) is False:
+            continue
+        if isinstance(c.get("finger"), str) and isinstance(c.get("force"), list):
+            pressed[c["finger"]] = float(np.linalg.norm(np.asarray(c["force"], dtype=np.float64)))
+    return pressed
+
+
 class RigLink(Closeable):
     """One Zenoh session on a rig; keeps the newest joints and probe pose and recent forces."""
 
@@ -85,11 +101,8 @@ class RigLink(Closeable):
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
         truth = unpack_map(sample.payload.to_bytes())
-        clock, contacts = truth.get("clock"), truth.get("contacts")
-        pressed = {}
-        for c in contacts if isinstance(contacts, list) else []:
-            if isinstance(c, dict) and isinstance(c.get("finger"), str) and isinstance(c.get("force"), list):
-                pressed[c["finger"]] = float(np.linalg.norm(np.asarray(c["force"], dtype=np.float64)))
+        clock = truth.get("clock")
+        pressed = pressed_of(truth)
         with self._lock:
             if isinstance(clock, int | float):
                 self.clock = float(clock)

@@ -158,6 +158,11 @@ class OptoForceSimulator(Closeable):
         with self._lock:
             self._set_forces_locked(forces)
 
+    def forces(self) -> dict[str, list[float]]:
+        """The load set on each finger (N, as ``set_forces`` takes it), before noise."""
+        with self._lock:
+            return {finger: list(self._forces[i]) for i, finger in enumerate(self.fingers)}
+
     def set_sensor_error(self, finger: str | int, code: int) -> None:
         """Raise sensor-error code (1 not detected, 2 failure, 4 temperature; 0 clears)."""
         with self._lock:

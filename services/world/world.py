@@ -29,7 +29,7 @@ from common.service import Service, ServiceConfig
 from services.hand.simulator import SlcanSimulator
 from services.tactile.simulator import OptoForceSimulator
 from services.tracker.simulator import FastrakSimulator
-from services.world.physics import ContactWorld
+from services.world.physics import ContactWorld, FingerContact
 from services.world.scenario import Scenario
 from services.world.scenario import load as load_scenario
 
@@ -44,6 +44,14 @@ PACE_MIN = 0.25
 #: fault injection for tests, by signal to the world's PID: SIGUSR1 one garbled slcan line to the
 #: host, SIGUSR2 the hand silent for SILENCE_S (past the hand driver's watchdog)
 SILENCE_S = 0.6
+
+
+def sensed(contact: FingerContact) -> bool:
+    """Whether the fingertip's sensor reads this load. The simulated fingertip is a whole sphere,
+    but a real OptoForce senses only through its dome: a load pushing into the back half (the nail
+    side of the distal link) does not reach the sensor, so the DAQ reads nothing for it (and the
+    tactile sign check never mistakes a touch from behind for a sensor mounted with the wrong sign)."""
+    return bool(contact.force_sensor[2] > 0.0)
 
 
 @dataclass
@@ -117,11 +125,7 @@ class World:
         self.hand.set_external_torque(tau)
         loads: dict[str | int, list[float]] = {finger: [0.0, 0.0, 0.0] for finger in FINGERS}
         for contact in self.physics.contacts():
-            # The simulated fingertip is a whole sphere, but a real OptoForce senses only through
-            # its dome: a load pushing into the back half (the nail side of the distal link) does
-            # not reach the sensor, so the DAQ reads nothing for it (and the tactile sign check
-            # never mistakes a touch from behind for a sensor mounted with the wrong sign).
-            if contact.force_sensor[2] <= 0.0:
+            if not sensed(contact):
                 continue
             # The DAQ measures the force on the sensor, the reaction to the force on the object
             # (a press reads Fz < 0, as the real DAQ reports it); the tactile driver's sign undoes it.
@@ -163,6 +167,7 @@ class World:
                     "position": [float(x) for x in c.position],
                     "force": [float(x) for x in c.force],
                     "normal": [float(x) for x in c.normal],
+                    "sensed": sensed(c),
                 }
                 for c in contacts
             ],
