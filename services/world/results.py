@@ -42,6 +42,7 @@ def band_cell(row: dict[str, Any], key: str) -> str:
 
 
 def p_fc_cell(row: dict[str, Any]) -> str:
+    """Case A's P(FC) of a valid grasp, else empty (no band, or not measured)."""
     p = row.get("p_fc.unit")
     return "" if p is None or not row.get("valid", True) else f"{p:.0%}"
 
@@ -53,15 +54,24 @@ def validity(row: dict[str, Any], why: bool = True) -> str:
     return f"no: {row.get('reason') or 'unknown'}" if why else "NO"
 
 
-def rich_table(rows: list[dict[str, Any]], title: str) -> Table:
+#: console columns from which the table has room for P(FC) (below, rich would cut its numbers)
+P_FC_WIDTH = 100
+
+
+def rich_table(rows: list[dict[str, Any]], title: str, width: int | None = None) -> Table:
     """Table I for the console; ``valid`` comes second so that a narrow terminal never hides it,
-    and an invalid grasp's values are a dash there (its row is red; the reasons follow the table)."""
+    and an invalid grasp's values are a dash there (its row is red; the reasons follow the table).
+    P(FC) is shown on a console of ``P_FC_WIDTH`` columns or more (``width``; None: always); the
+    written tables always have it."""
+    with_p = width is None or width >= P_FC_WIDTH
     table = Table(title=title, box=box.SIMPLE_HEAD, collapse_padding=True, pad_edge=False)  # fits 80 columns
     for name in ("grasp", "valid", "object", "mu", "n"):
         table.add_column(name)
     for _, label in COLUMNS:
         table.add_column(label, justify="right", min_width=7)  # a value wraps at its ±, never cut
     table.add_column("FC (truth)")
+    if with_p:
+        table.add_column("P(FC)", min_width=5)  # the share of perturbed grasps in force closure
     for row in rows:
         table.add_row(
             row["grasp"],
@@ -71,6 +81,7 @@ def rich_table(rows: list[dict[str, Any]], title: str) -> Table:
             str(row["samples"]),
             *(measured_cell(row, key, "—") for key, _ in COLUMNS),
             _closure(row, "—"),
+            *([p_fc_cell(row) or ("-" if row.get("valid", True) else "—")] if with_p else []),
             style=None if row.get("valid", True) else "red",
         )
     return table
