@@ -27,7 +27,7 @@ from services.world.rig import NICE
 from services.world.scenario import PROBE, PROBE_RADIUS, SceneObject
 from services.world.scenario import load as load_scenario
 from services.world.world import World
-from tests.helpers import ROOT, Proc, free_port, start_router, wait_for
+from tests.helpers import ROOT, Proc, free_port, service_status, start_router, wait_for
 
 pytestmark = pytest.mark.core  # scores grasps: needs the compiled core (conftest)
 
@@ -187,6 +187,8 @@ def adapter_rig(tmp_path: Path) -> Iterator[tuple[str, Path, Path]]:
         procs.append(Proc("-m", "services.tactile", *common, "--port", devices["tactile"],
                           "--state-file", str(tmp_path / "tare.json")))  # fmt: skip
         procs.append(Proc("-m", "services.tracker", *common, "--port", devices["tracker"]))
+        for service in ("hand", "tactile", "tracker"):  # up, as a user's rig is before calibrating
+            service_status(endpoint, "cal", service, timeout=60)
         yield endpoint, tmp_path / "quality.yaml", tmp_path
     finally:
         for proc in reversed(procs):
