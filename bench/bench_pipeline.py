@@ -4,7 +4,8 @@ Prints the metrics rate, the latency from the force stamp to the metrics' receip
 includes their delivery through the router) p50/p99, the same to the publication (the metrics'
 ``age.set``), and the latency of the first and last second (a growing backlog shows as a rising
 latency).
-Targets (issue 7): metrics at 1 kHz, p50 <= 2 ms, p99 <= 10 ms.
+Targets (issue 7): metrics at 1 kHz, p50 <= 2 ms, p99 <= 10 ms. ``runs=N`` (default 3) runs it N
+times and ends with the spread and how many runs met the targets.
 """
 
 from __future__ import annotations
@@ -40,12 +41,34 @@ def rss_mib(pid: int) -> float:
 
 
 def main() -> int:
+    # e.g. queue=1: any top-level setting, to compare; fingers=4: the ring finger in contact too;
+    # runs=N: N runs one after the other (default 3: on a shared host one run may sit in a slow mode
+    # throughout, with its queue full), then a summary
+    overrides = {k: yaml.safe_load(v) for k, v in (a.split("=", 1) for a in sys.argv[1:])}
+    runs = int(overrides.pop("runs", 3))
+    figures = []
+    for k in range(runs):
+        print(f"== run {k + 1} of {runs}")
+        found = run(dict(overrides))
+        if found is None:
+            return 1
+        figures.append(found)
+    rates, p50s, p99s = (np.array(column) for column in zip(*figures, strict=True))
+    met = int(np.sum((rates >= 990.0) & (p50s <= 2.0) & (p99s <= 10.0)))
+    print(
+        f"pipeline: {runs} runs: rate {rates.min():.0f}-{rates.max():.0f} Hz (median {np.median(rates):.0f}), "
+        f"p50 {p50s.min():.2f}-{p50s.max():.2f} ms (median {np.median(p50s):.2f}), "
+        f"p99 {p99s.min():.1f}-{p99s.max():.1f} ms; {met} of {runs} met 1 kHz (>= 990 Hz), p50 <= 2 ms, p99 <= 10 ms"
+    )
+    return 0
+
+
+def run(overrides: dict[str, Any]) -> tuple[float, float, float] | None:
+    """One run: its figures printed; (metrics rate Hz, latency p50 ms, p99 ms), None without metrics."""
     router, endpoint = start_router()
     with router, tempfile.TemporaryDirectory() as tmp:
         config = Path(tmp) / "quality.yaml"
         settings = {"mu": 0.4, "max_rate": 1000, "contact": {"threshold": 0.2}}
-        # e.g. queue=1: any top-level setting, to compare; fingers=4: the ring finger in contact too
-        overrides = {k: yaml.safe_load(v) for k, v in (a.split("=", 1) for a in sys.argv[1:])}
         fingers = str(overrides.pop("fingers", 3))
         settings.update(overrides)
         config.write_text(yaml.safe_dump(settings))
@@ -97,7 +120,7 @@ def main() -> int:
         data = np.array(samples)
     if len(data) == 0:
         print("pipeline: no metrics received")
-        return 1
+        return None
     latency = (data[:, 0] - data[:, 1]) * 1e3
     t = data[:, 0] - data[0, 0]
     span = t[-1] - t[0]
@@ -147,7 +170,7 @@ def main() -> int:
         f"coalesced {counters.get('coalesced_forces', 0)}, "
         f"dropped {counters['dropped']}"
     )
-    return 0
+    return len(data) / span, float(np.percentile(latency, 50)), float(np.percentile(latency, 99))
 
 
 if __name__ == "__main__":
