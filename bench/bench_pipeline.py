@@ -45,7 +45,10 @@ def main() -> int:
     # runs=N: N runs one after the other (default 3: on a shared host one run may sit in a slow mode
     # throughout, with its queue full), then a summary
     overrides = {k: yaml.safe_load(v) for k, v in (a.split("=", 1) for a in sys.argv[1:])}
-    runs = int(overrides.pop("runs", 3))
+    runs = overrides.pop("runs", 3)
+    if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
+        print(f"runs: expected a whole number >= 1, got {runs!r}", file=sys.stderr)
+        return 2
     figures = []
     for k in range(runs):
         print(f"== run {k + 1} of {runs}")

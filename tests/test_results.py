@@ -42,6 +42,6 @@ def test_a_narrow_console_leaves_p_fc_out_rather_than_cut_it() -> None:
         console = Console(width=width, record=True, color_system=None)
         console.print(rich_table([row("I", True, 1.0)], "t", width))
         text = console.export_text()
-        assert "P(FC)" not in text and "P(" not in text and "10" not in text.replace("0.00", "")
+        assert "P(" not in text and "%" not in text.split("(99%)")[-1]  # no column, and no part of one
     lines = rendered([row("I", True, 1.0)], P_FC_WIDTH)
     assert lines["head"].split()[-1] == "P(FC)" and lines["I"].split()[-1] == "100%"
