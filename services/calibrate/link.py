@@ -34,9 +34,9 @@ class RigError(LinkError):
 
 def pressed_of(truth: dict[str, Any]) -> dict[str, float]:
     """Each finger's press on the probe (N) in a ``sim/truth`` map: its last sensed contact, as
-    the world's DAQ reads it. A load the dome does not sense (``sensed: false``, on the back of the fingertip) is no press:
-    the probe goes on towards the dome, and a press that lands there is not waited for as a
-    lagging tactile stream."""
+    the world's DAQ reads it. A load the dome does not sense (``sensed: false``, on the back of the
+    fingertip) is no press: the probe goes on towards the dome, and a press that lands there is not
+    waited for as a lagging tactile stream."""
     contacts = truth.get("contacts")
     pressed: dict[str, float] = {}
     for c in contacts if isinstance(contacts, list) else []:
