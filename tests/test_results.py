@@ -6,7 +6,7 @@ from typing import Any
 
 from rich.console import Console
 
-from services.world.results import COLUMNS, P_FC_WIDTH, rich_table
+from services.world.results import COLUMNS, rich_table
 
 
 def row(grasp: str, valid: bool, p_fc: float | None) -> dict[str, Any]:
@@ -21,10 +21,10 @@ def row(grasp: str, valid: bool, p_fc: float | None) -> dict[str, Any]:
 def rendered(rows: list[dict[str, Any]], width: int = 200) -> dict[str, str]:
     """Each grasp's line of the table printed ``width`` columns wide, and its head under "head"."""
     console = Console(width=width, record=True, color_system=None)
-    console.print(rich_table(rows, "t", width))
+    console.print(rich_table(rows, "t", console))
     lines = console.export_text().splitlines()
     out = {r["grasp"]: next(line for line in lines if line.strip().startswith(r["grasp"] + " ")) for r in rows}
-    return {**out, "head": next(line for line in lines if "FC (truth)" in line)}
+    return {**out, "head": next(line for line in lines if line.split()[:1] == ["grasp"])}
 
 
 def test_the_console_table_shows_p_fc_of_valid_grasps_only() -> None:
@@ -35,13 +35,17 @@ def test_the_console_table_shows_p_fc_of_valid_grasps_only() -> None:
     assert "97%" not in lines["III"] and "0.00352" not in lines["III"] and lines["III"].split()[-1] == "—"
 
 
-def test_a_narrow_console_leaves_p_fc_out_rather_than_cut_it() -> None:
-    """Below P_FC_WIDTH columns rich would cut the column (100 % read as "10"): it is left out
-    there, and every value that is shown is whole."""
-    for width in (80, P_FC_WIDTH - 1):
-        console = Console(width=width, record=True, color_system=None)
-        console.print(rich_table([row("I", True, 1.0)], "t", width))
-        text = console.export_text()
-        assert "P(" not in text and "%" not in text.split("(99%)")[-1]  # no column, and no part of one
-    lines = rendered([row("I", True, 1.0)], P_FC_WIDTH)
-    assert lines["head"].split()[-1] == "P(FC)" and lines["I"].split()[-1] == "100%"
+def test_p_fc_is_shown_whole_or_not_at_all() -> None:
+    """Where the table with P(FC) does not fit, rich would cut the column (100 % read as "10"): it
+    is left out there; at every width it is either whole or absent, and a wide console has it."""
+    long = {**row("I", True, 1.0), "object": "styrofoam"}
+    shown = {}
+    for width in range(80, 131, 5):
+        lines = rendered([long], width)
+        text = "\n".join(lines.values())
+        shown[width] = "P(FC)" in lines["head"]
+        if shown[width]:
+            assert lines["head"].split()[-1] == "P(FC)" and lines["I"].split()[-1] == "100%", width
+        else:
+            assert "P(" not in text and "%" not in lines["I"].split("(99%)")[-1], width  # no part of it
+    assert not shown[80] and shown[130]

@@ -264,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
     if rows:
         shown = [{**row, "object": row["object"] or "", "mu": math.nan if row["mu"] is None else row["mu"]}
                  for row in rows]  # fmt: skip
-        console.print(rich_table(shown, f"graspq report: {Path(args.recording).name}", console.width))
+        console.print(rich_table(shown, f"graspq report: {Path(args.recording).name}", console))
     invalid = [row for row in rows if not row["valid"]]
     for row in invalid:
         print(f"segment {row['grasp']} is invalid: {row['reason']}")

@@ -7,11 +7,13 @@ nothing it read is shown as measured.
 from __future__ import annotations
 
 import csv
+import io
 import json
 from pathlib import Path
 from typing import Any
 
 from rich import box
+from rich.console import Console
 from rich.table import Table
 
 COLUMNS = [
@@ -54,16 +56,22 @@ def validity(row: dict[str, Any], why: bool = True) -> str:
     return f"no: {row.get('reason') or 'unknown'}" if why else "NO"
 
 
-#: console columns from which the table has room for P(FC) (below, rich would cut its numbers)
-P_FC_WIDTH = 100
-
-
-def rich_table(rows: list[dict[str, Any]], title: str, width: int | None = None) -> Table:
+def rich_table(rows: list[dict[str, Any]], title: str, console: Console | None = None) -> Table:
     """Table I for the console; ``valid`` comes second so that a narrow terminal never hides it,
     and an invalid grasp's values are a dash there (its row is red; the reasons follow the table).
-    P(FC) is shown on a console of ``P_FC_WIDTH`` columns or more (``width``; None: always); the
-    written tables always have it."""
-    with_p = width is None or width >= P_FC_WIDTH
+    P(FC) is shown where it fits whole on ``console`` (rich would cut its numbers: 100 % as "10");
+    without a console, always; the written tables always have it."""
+    table = _table(rows, title, True)
+    if console is not None:
+        # rich gives a column one width for its head and cells: a whole head is a whole column
+        probe = Console(width=console.width, file=io.StringIO(), record=True, color_system=None)
+        probe.print(table)
+        if "P(FC)" not in probe.export_text():
+            table = _table(rows, title, False)
+    return table
+
+
+def _table(rows: list[dict[str, Any]], title: str, with_p: bool) -> Table:
     table = Table(title=title, box=box.SIMPLE_HEAD, collapse_padding=True, pad_edge=False)  # fits 80 columns
     for name in ("grasp", "valid", "object", "mu", "n"):
         table.add_column(name)

@@ -187,7 +187,7 @@ def report(
         title += (", contacts refined by the objects' shapes" if args.shapes else "") + (
             " (interrupted)" if interrupted else ""
         )
-        console.print(rich_table(rows, title, console.width))
+        console.print(rich_table(rows, title, console))
         for path in write(rows, out, title):
             console.print(f"wrote {path}")
     invalid = [row for row in rows if not row["valid"]]
