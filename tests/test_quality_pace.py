@@ -84,7 +84,7 @@ def test_bursty_forces_make_the_state_degraded_and_say_why(router: str, tmp_path
         fake.start(50, 0.005)
         send_in_bursts(fake, WINDOW + 2.0)
         status = status_of(session)
-        assert status["state"] == "degraded", status
+        assert status["state"] == "degraded", (status["state"], status["detail"])
         assert "the forces allow" in status["detail"] and "over the last" in status["detail"], status
         assert got, "no metrics at all: the bursts were not scored"
 

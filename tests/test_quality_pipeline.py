@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections import deque
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -384,3 +385,68 @@ def test_metrics_decode_names_the_bad_field(changes: dict, field: str) -> None:
     with pytest.raises(MessageError) as err:
         Metrics.decode(pack(metrics_map(**changes)))
     assert str(err.value).startswith(field), str(err.value)
+
+
+class Wire:
+    """One link's samples in the order they were sent, each arriving at its time on the wire's
+    clock; every poll of a channel costs ``POLL`` of it, and one poll, ``pause_at``, stands for the
+    worker thread being descheduled for ``PAUSE`` (a busy host)."""
+
+    POLL, PAUSE = 20e-6, 0.2
+
+    def __init__(self, sent: list[tuple[float, str, bytes]], pause_at: int) -> None:
+        self.sent = deque(sent)
+        self.clock, self.polls, self.pause_at = 0.0, 0, pause_at
+        self.waiting: dict[str, deque[bytes]] = {name: deque(maxlen=1024) for name in ("joints", "pose", "forces")}
+
+    def poll(self, name: str) -> SimpleNamespace | None:
+        import zenoh
+
+        self.polls += 1
+        self.clock += self.POLL + (self.PAUSE if self.polls == self.pause_at else 0.0)
+        while self.sent and self.sent[0][0] <= self.clock:
+            _, stream, payload = self.sent.popleft()
+            self.waiting[stream].append(payload)
+        waiting = self.waiting[name]
+        return SimpleNamespace(payload=zenoh.ZBytes(waiting.popleft())) if waiting else None
+
+    def channel(self, name: str) -> SimpleNamespace:
+        return SimpleNamespace(try_recv=lambda: self.poll(name))
+
+
+@pytest.mark.parametrize("pause_at", range(20, 32))
+def test_a_force_sample_is_taken_with_the_samples_sent_before_it(pause_at: int) -> None:
+    """Joints, pose and forces at 1 kHz on one link, the worker descheduled for 0.2 s at any one
+    poll of its channels: every force sample it takes finds the joints and pose sent before it
+    (none is skipped as stale while they wait in their channels)."""
+    from common.messages import Joints, Pose
+    from common.service import Service
+    from services.quality.service import QualityConfig, QualityPipeline
+
+    config = QualityConfig(params=QualityParams().updated({"mu": 0.4}), max_rate=1000)
+    pipeline = QualityPipeline(Service("quality", config), config)
+    t0 = pipeline.clock() - 1.0
+    sent: list[tuple[float, str, bytes]] = []
+    for k in range(400):
+        t = 0.001 * k
+        sent.append((t, "joints", Joints(t0 + t, k, list(Q)).encode()))
+        sent.append((t, "pose", Pose(t0 + t, k, [0.36, -0.05, 0.24], [1.0, 0.0, 0.0, 0.0]).encode()))
+        sent.append((t, "forces", Forces(t0 + t + 0.0002, k, {"index": [0.5, 0.1, 2.0]}).encode()))
+    wire = Wire(sent, pause_at)
+    pipeline.clock = lambda: t0 + wire.clock
+    streams = [(wire.channel("joints"), pipeline.on_joints), (wire.channel("pose"), pipeline.on_pose)]
+    pipeline.attach(streams, wire.channel("forces"))
+    scored = 0
+    for _ in range(2000):  # a set costs the worker 0.5 ms: it keeps up with the forces
+        pipeline._drain(forces=True)
+        forces, _ = next_sample(pipeline._pending, 1.0 / config.max_rate)
+        if forces is not None:
+            scored += pipeline.process(forces) is not None
+            wire.clock += 0.0005
+        elif not wire.sent:
+            break
+        else:
+            wire.clock = max(wire.clock, wire.sent[0][0])  # the worker waits for the next sample
+    counters = pipeline.svc.counters.snapshot()
+    assert not wire.sent and scored > 100, (scored, counters)
+    assert "sets_skipped_stale" not in counters, counters

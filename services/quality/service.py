@@ -151,12 +151,23 @@ class QualityPipeline:
         streams = [(keys.joints, self.on_joints), (keys.pose, self.on_pose)]
         if self.config.hand_pose_key:
             streams.append((self.config.hand_pose_key, self.on_hand_pose))
+        inputs: list[tuple[Any, Callable[[zenoh.Sample], None]]] = []
         for key, on in streams:
             sub = self.svc.declare(session.declare_subscriber(key, zenoh.handlers.RingChannel(CHANNEL)))
-            self._inputs.append((sub.handler, on))
+            inputs.append((sub.handler, on))
         forces = session.declare_subscriber(keys.forces, zenoh.handlers.RingChannel(CHANNEL))
         self._forces_sub = self.svc.declare(forces)
-        self._worker_inputs = [*self._inputs, (forces.handler, self.on_forces)]
+        self.attach(inputs, forces.handler)
+
+    def attach(self, inputs: list[tuple[Any, Callable[[zenoh.Sample], None]]], forces: Any) -> None:
+        """The channels the worker drains: ``inputs`` (channel, decoder) and the forces' channel.
+
+        The worker takes the forces first: a joints or pose sample sent before a force sample is
+        then in its channel by the time the force sample is taken. Taken the other way round, a
+        burst that is still arriving leaves its newest forces without their joints, and those sets
+        were skipped as stale while the joints waited in the channel."""
+        self._inputs = list(inputs)
+        self._worker_inputs = [(forces, self.on_forces), *self._inputs]
 
     def _received(self, stream: str, payload: bytes, cls: type[Any]) -> Any:
         """The decoded message, or None when it is dropped: over ``max_sample`` bytes, malformed,
@@ -273,9 +284,9 @@ class QualityPipeline:
         self._pending.append(msg)
 
     def _drain(self, forces: bool) -> None:
-        """Take every sample waiting in the joints, pose (and hand pose) channels, and with
-        ``forces`` (the worker only) then in the forces channel; each loop is bounded by the
-        channel's capacity."""
+        """Take every sample waiting, with ``forces`` (the worker only) first in the forces channel
+        (:meth:`attach`), then in the joints, pose (and hand pose) channels; each loop is bounded by
+        the channel's capacity."""
         inputs = self._worker_inputs if forces else self._inputs
         with self._drain_lock:
             for handler, on in inputs:
