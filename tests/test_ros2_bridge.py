@@ -123,7 +123,10 @@ def test_out_keys_tokens_attachments_and_payloads(router: str) -> None:
         put(session, "graspq/lab-2/tracker/pose", pose)
         put(session, "graspq/lab-2/quality/metrics", metrics())
         put(session, "graspq/lab-2/tactile/forces", b"garbage")
-        wait_for(lambda: got.on(keys["metrics"]) and len(got.on(keys["tf"])) >= 2, 10)
+        # every output read below, not only those of the last puts: in one CI run the index wrench
+        # had not come when the metrics and /tf had
+        wanted = ("index", "pose", "metrics")
+        wait_for(lambda: all(got.on(keys[k]) for k in wanted) and len(got.on(keys["tf"])) >= 2, 10)
 
         payload, raw = got.on(keys["joints"])[0]
         assert raw is not None
@@ -149,8 +152,8 @@ def test_out_keys_tokens_attachments_and_payloads(router: str) -> None:
         tf_seqs = [Attachment.decode(a).sequence_number for _, a in got.on(keys["tf"]) if a]
         assert tf_seqs == sorted(tf_seqs) and tf_seqs[0] == 1
 
-        replies = query_map(session, "graspq/lab-2/ros2/status")
-        assert replies[0]["counters"]["dropped"].get("bad_forces") == 1
+        status_of = lambda: query_map(session, "graspq/lab-2/ros2/status")[0]  # noqa: E731
+        assert wait_for(lambda: status_of()["counters"]["dropped"].get("bad_forces"), 10) == 1
 
 
 def test_sensor_frames_on_tf_follow_the_kinematics(router: str) -> None:
@@ -441,7 +444,8 @@ def test_up_ros2_serves_the_run_to_a_ros_node(tmp_path: Path) -> None:
     from tests.helpers import free_port
 
     rig = f"upros{os.getpid()}"
-    args = ["-m", "services.world.up", "--headless", "--grasps", "I", "--duration", "0.6", "--ros2"]
+    # a hold long enough that the login session below is subscribed before it ends on a busy host
+    args = ["-m", "services.world.up", "--headless", "--grasps", "I", "--duration", "2.0", "--ros2"]
     args += ["--rig", rig, "--port", str(free_port()), "--out", str(tmp_path)]
     got: list[Any] = []
 
@@ -463,4 +467,4 @@ def test_up_ros2_serves_the_run_to_a_ros_node(tmp_path: Path) -> None:
     assert code in (0, 3), up.output()  # 3: a grasp invalid on a busy host
     assert got and all(q.header.frame_id == "object" for q in got), len(got)
     if code == 0:
-        assert any(q.force_closure for q in got)
+        assert any(q.force_closure for q in got), (len(got), up.output()[-2000:])
