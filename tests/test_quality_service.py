@@ -224,9 +224,9 @@ def test_a_batch_of_grasps_in_one_query_each_scored_or_refused_alone(router: str
         results = c.evaluate_batch(grasps, per_query=100)  # two queries
         assert len(results) == len(grasps)
         assert "edges" in results[7]["error"] and results[7]["error"].startswith("grasps[7]:")
-        for grasp, result in zip(grasps, results, strict=True):
+        for k, (grasp, result) in enumerate(zip(grasps, results, strict=True)):
             if grasp is not grasps[7]:
-                assert result == evaluate(grasp)
+                assert result == evaluate(grasp), (k, result)
         with pytest.raises(QueryError, match="at most 256"):
             c._one(c.keys.of("quality", "evaluate"), {"grasps": [{}] * 257}, 10.0)
         with pytest.raises(QueryError, match="unknown field 'mu'"):
@@ -234,7 +234,8 @@ def test_a_batch_of_grasps_in_one_query_each_scored_or_refused_alone(router: str
         with pytest.raises(ValueError, match="per_query"):
             c.evaluate_batch(grasps, per_query=0)
         status = c.status("quality")
-    assert status["counters"]["evaluated_grasps"] == 150 and status["counters"]["dropped"]["bad_evaluate_grasp"] == 1
+    counters = status["counters"]
+    assert counters["evaluated_grasps"] == 150 and counters["dropped"]["bad_evaluate_grasp"] == 1, counters
 
 
 def test_queries_from_a_separate_process(router: str, quality: Proc) -> None:
