@@ -8,6 +8,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import zenoh
 from scipy.spatial.transform import Rotation, Slerp
 
 from common.geometry import invert, pose_matrix, slerp
@@ -400,8 +401,6 @@ class Wire:
         self.waiting: dict[str, deque[bytes]] = {name: deque(maxlen=1024) for name in ("joints", "pose", "forces")}
 
     def poll(self, name: str) -> SimpleNamespace | None:
-        import zenoh
-
         self.polls += 1
         self.clock += self.POLL + (self.PAUSE if self.polls == self.pause_at else 0.0)
         while self.sent and self.sent[0][0] <= self.clock:

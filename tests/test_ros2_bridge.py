@@ -152,8 +152,8 @@ def test_out_keys_tokens_attachments_and_payloads(router: str) -> None:
         tf_seqs = [Attachment.decode(a).sequence_number for _, a in got.on(keys["tf"]) if a]
         assert tf_seqs == sorted(tf_seqs) and tf_seqs[0] == 1
 
-        status_of = lambda: query_map(session, "graspq/lab-2/ros2/status")[0]  # noqa: E731
-        assert wait_for(lambda: status_of()["counters"]["dropped"].get("bad_forces"), 10) == 1
+        status_key = "graspq/lab-2/ros2/status"
+        assert wait_for(lambda: query_map(session, status_key)[0]["counters"]["dropped"].get("bad_forces"), 10) == 1
 
 
 def test_sensor_frames_on_tf_follow_the_kinematics(router: str) -> None:
@@ -444,7 +444,7 @@ def test_up_ros2_serves_the_run_to_a_ros_node(tmp_path: Path) -> None:
     from tests.helpers import free_port
 
     rig = f"upros{os.getpid()}"
-    # a hold long enough that the login session below is subscribed before it ends on a busy host
+    # a hold long enough for force closure on a busy host (with 0.6 s one valid run had none in it)
     args = ["-m", "services.world.up", "--headless", "--grasps", "I", "--duration", "2.0", "--ros2"]
     args += ["--rig", rig, "--port", str(free_port()), "--out", str(tmp_path)]
     got: list[Any] = []
