@@ -266,7 +266,8 @@ class Service(Closeable):
 
     def add_status(self, name: str, provider: Callable[[], Any]) -> None:
         """Add a field computed at query time to the status reply."""
-        self._extra[name] = provider
+        with self._lock:  # a status query may be iterating the fields on another thread
+            self._extra[name] = provider
 
     def status(self) -> dict[str, Any]:
         with self._lock:
@@ -281,11 +282,12 @@ class Service(Closeable):
                 "stamp": time.time(),
                 "device": dict(self._device),
             }
+            extra = list(self._extra.items())
         out["counters"] = self.counters.snapshot()
         if self.config.zenoh.streams == "udp" and self._session is not None:
             # where the streams travel now: "udp", or "tcp" when the UDP link did not open (or was lost)
             out["stream_link"] = "udp" if has_udp_link(self._session) else "tcp"
-        for name, provider in self._extra.items():
+        for name, provider in extra:
             out[name] = provider()
         return out
 

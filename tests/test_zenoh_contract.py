@@ -154,3 +154,35 @@ def test_an_error_reply_in_any_bytes_is_a_query_error_not_a_crash(router: str) -
                 get(asker, key, timeout=2.0)
         finally:
             queryable.undeclare()
+
+
+def test_status_can_be_read_while_fields_are_added() -> None:
+    """A service adds its status fields as it starts, while a status query may already be reading
+    them on one of Zenoh's threads: each read gives the fields added so far, never an error."""
+    svc = Service("probe", ServiceConfig())
+    svc.add_status("slow", lambda: threading.Event().wait(0.002))  # gives up the GIL mid-read
+    errors: list[BaseException] = []
+    done = threading.Event()
+
+    def read() -> None:
+        for _ in range(500):  # bounded: about 1 s
+            if done.is_set():
+                return
+            try:
+                svc.status()
+            except RuntimeError as exc:  # "dictionary changed size during iteration"
+                errors.append(exc)
+                return
+
+    reader = threading.Thread(target=read)
+    reader.start()
+    try:
+        for k in range(200):
+            svc.add_status(f"field{k}", lambda k=k: k)
+            threading.Event().wait(0.001)
+    finally:
+        done.set()
+        reader.join(timeout=10)
+    assert not errors, errors
+    status = svc.status()
+    assert status["field199"] == 199 and status["slow"] is False

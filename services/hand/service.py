@@ -349,13 +349,13 @@ def _serve(svc: Service, driver: AllegroDriver, control: HandControl, config: Ha
 
         return handler
 
+    svc.add_status("control", control.status)
+    svc.add_status("liveness", book.status)
+    svc.add_status("period_ms", lambda: config.period_ms)
     # servo first: _Commands serves due keys in the order they were added
     servo_cb, target_cb = arrived(commands.add("servo", on_servo)), arrived(commands.add("target", on_target))
     svc.subscribe(keys.of("hand", "servo"), servo_cb, name="servo", max_bytes=MAX_PAYLOAD)
     svc.subscribe(keys.of("hand", "target"), target_cb, name="target", max_bytes=MAX_PAYLOAD)
-    svc.add_status("control", control.status)
-    svc.add_status("liveness", book.status)
-    svc.add_status("period_ms", lambda: config.period_ms)
     commands.start()
     heartbeat = Heartbeat(config.heartbeat_fd)
     try:

@@ -718,6 +718,15 @@ def main(config: QualityConfig) -> int:
     with Service("quality", config) as svc:
         pipeline = QualityPipeline(svc, config)
         pipeline.resume()
+        # status has every field before any other queryable answers: a script that saw params
+        # answer may read status next
+        svc.add_status("streams", pipeline.stream_status)
+        svc.add_status("params", lambda: pipeline.params.to_map())
+        svc.add_status("params_source", lambda: pipeline.params_source)
+        svc.set_device(
+            fingers=list(FINGERS),
+            hand=config.contact.hand.side if hasattr(config.contact.hand, "side") else "right",
+        )
         keys = svc.keys
         pipeline.subscribe(svc.session)
         small = config.max_params
@@ -727,13 +736,6 @@ def main(config: QualityConfig) -> int:
         svc.queryable(keys.of("quality", "history"), pipeline.on_history, name="history", max_bytes=small)
         evaluate_cap = config.max_request
         svc.queryable(keys.of("quality", "evaluate"), pipeline.on_evaluate, name="evaluate", max_bytes=evaluate_cap)
-        svc.add_status("streams", pipeline.stream_status)
-        svc.add_status("params", lambda: pipeline.params.to_map())
-        svc.add_status("params_source", lambda: pipeline.params_source)
-        svc.set_device(
-            fingers=list(FINGERS),
-            hand=config.contact.hand.side if hasattr(config.contact.hand, "side") else "right",
-        )
         svc.set_state("waiting", pipeline.waiting_for())
         pipeline.run()
     return 0
