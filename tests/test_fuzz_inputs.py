@@ -187,7 +187,8 @@ def check_alive(rig: LoopbackRig, session: zenoh.Session, since: dict[str, int])
     exception that escaped a Zenoh callback: Zenoh prints it, nothing counts it)."""
     for name, proc in rig.procs.items():
         assert proc.popen.poll() is None, f"{name} exited: {proc.output()[-3000:]}"
-        assert query_map(session, f"graspq/{RIG}/{name}/status", timeout=REPLY_TIMEOUT), name
+        answered = query_map(session, f"graspq/{RIG}/{name}/status", timeout=REPLY_TIMEOUT)
+        assert answered, f"{name} did not answer status in {REPLY_TIMEOUT} s; its log:\n{proc.output()[-3000:]}"
         new = proc.output()[since.get(name, 0) :]
         assert "Traceback" not in new, f"an exception escaped a callback of {name}:\n{new[-3000:]}"
 
@@ -277,7 +278,9 @@ def test_metrics_flow_after_the_fuzz(rig: LoopbackRig, session: zenoh.Session) -
                      encoding=zenoh.Encoding(ENCODING), timeout=REPLY_TIMEOUT))  # fmt: skip
     with MetricsLog(session, RIG) as metrics:  # the session is the module's: end the subscriber here
         wait_for(lambda: metrics.count() > 10, timeout=30)
-        assert metrics.rate(3.0) > 10
+        # still flowing, not stopped: a starved simulated rig runs slower than the 100 Hz it is
+        # set to (beside two CPU hogs its world ran at a quarter of real time: 10 metrics a second)
+        assert metrics.rate(3.0) > 2
     check_alive(rig, session, log_sizes(rig))
     for name in rig.procs:
         assert service_status(rig.endpoint, RIG, name)["state"] != "error", name
