@@ -55,8 +55,10 @@ def test_open_router_bridges_to_ros_and_answers_its_status() -> None:
             wrench = independent(codec.WRENCH_STAMPED, send_until(device, got, [0.25, -0.5, 3.0]))
             assert (wrench.wrench.force.x, wrench.wrench.force.z) == (0.25, 3.0)
             assert wrench.header.frame_id == "index_sensor"
-            status = wait_for(lambda: query_map(node, f"graspq/{RIG}/ros2/status", timeout=1.0), 10)[0]
-            assert status["state"] == "running" and status["ros2"]["node"] == "graspq_bridge"
+            # the bridge answers status from its start; it is running once its node is up
+            key = f"graspq/{RIG}/ros2/status"
+            status = wait_for(lambda: [r for r in query_map(node, key, timeout=1.0) if r["state"] == "running"], 10)[0]
+            assert status["ros2"]["node"] == "graspq_bridge"
             got.sub.undeclare()
         assert proc.stop() == 0
         assert "--no-auth: no login and no access control" in proc.output()

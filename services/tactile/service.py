@@ -285,11 +285,11 @@ def main(config: TactileConfig) -> int:
             magnitude=magnitude,
             window=max(TARE_WINDOW, 2 * TARE_MIN_SAMPLES / config.speed),
         )
-        stack.enter_context(driver)
         signs = SignCheck(dict(config.sign))
         svc.add_status("ports", driver.status)
         svc.add_status("tare", tare.status)
         svc.add_status("sign_check", lambda: dict(signs.reported))
+        stack.enter_context(driver)  # opening may set the state: status has its fields by then
         pub = svc.publisher(svc.keys.forces, drop=True)
 
         def on_zero(query: zenoh.Query) -> None:
