@@ -274,6 +274,15 @@ GRASP = {
 }
 
 
+def raised(name: str) -> tuple[str, ...]:
+    """The priority ``graspq up`` gives a service (services/world/rig.py), as a prefix for
+    ``Proc``: a starved simulated hand trips its own watchdog and stops its joints while it
+    reopens (needs root; without it the service runs at normal priority)."""
+    from services.world.rig import NICE
+
+    return ("nice", "-n", str(NICE[name])) if NICE.get(name) and os.geteuid() == 0 else ()
+
+
 class LoopbackRig:
     """A router and the four services (the devices ``--sim``) on loopback, as a lab runs them
     on one PC; run-time state (quality params, tare offsets) in ``state_dir``, not the user's."""
@@ -292,7 +301,9 @@ class LoopbackRig:
             common = ("--connect", self.endpoint, "--rig", rig)
             for name in DEVICES:
                 extra = hand_args if name == "hand" else ()
-                self.procs[name] = Proc("-m", f"services.{name}", "--sim", *common, *extra, env=self.env)
+                self.procs[name] = Proc(
+                    "-m", f"services.{name}", "--sim", *common, *extra, env=self.env, prefix=raised(name)
+                )
             self.procs["quality"] = Proc("-m", "services.quality", *common, *quality_args, env=self.env)
         except BaseException:
             self.close()

@@ -25,7 +25,7 @@ from hypothesis import strategies as st
 
 from common.messages import ENCODING, FINGERS, Forces, Joints, Pose, unpack_map
 from tests.helpers import Proc, client, query_map, service_status, wait_for
-from tests.netlab import DEVICES, GRASP, LoopbackRig, MetricsLog, answers
+from tests.netlab import DEVICES, GRASP, LoopbackRig, MetricsLog, answers, raised
 
 pytestmark = [pytest.mark.core, pytest.mark.timeout(1200)]
 
@@ -146,7 +146,8 @@ parameters = st.text(alphabet=string.ascii_letters + string.digits + "=;.-_", ma
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LoopbackRig]:
     running = LoopbackRig(RIG, str(tmp_path_factory.mktemp("state")))
-    world = Proc("-m", "services.world", "--connect", running.endpoint, "--rig", RIG, env=running.env)
+    world = Proc("-m", "services.world", "--connect", running.endpoint, "--rig", RIG, env=running.env,
+                 prefix=raised("world"))  # fmt: skip
     running.procs["world"] = world
     try:
         with client(running.endpoint) as s:
@@ -191,6 +192,20 @@ def check_alive(rig: LoopbackRig, session: zenoh.Session, since: dict[str, int])
         assert answered, f"{name} did not answer status in {REPLY_TIMEOUT} s; its log:\n{proc.output()[-3000:]}"
         new = proc.output()[since.get(name, 0) :]
         assert "Traceback" not in new, f"an exception escaped a callback of {name}:\n{new[-3000:]}"
+
+
+def rig_report(rig: LoopbackRig, session: zenoh.Session) -> str:
+    """Each service's state and detail (or that it did not answer) and the tail of its log: what a
+    failure needs to say why (a service starved on a busy host, or one that stopped)."""
+    parts = []
+    for name, proc in rig.procs.items():
+        try:
+            replies = query_map(session, f"graspq/{RIG}/{name}/status", timeout=2.0)
+            said = f"{replies[0]['state']}: {replies[0]['detail']}" if replies else "no status reply"
+        except RuntimeError as exc:
+            said = f"status refused: {exc}"
+        parts.append(f"--- {name}: {said}\n{proc.output()[-1500:]}")
+    return "\n".join(parts)
 
 
 def classes(**fixed: Any) -> Any:
@@ -263,7 +278,7 @@ def test_queryables_always_answer(rig: LoopbackRig, session: zenoh.Session, key:
         if not replies:
             unanswered.append(f"{selector} with {len(payload or b'')} bytes")
         elif key.endswith("/status"):
-            assert replies[0].ok is not None, f"status query refused: {replies[0].err}"
+            assert replies[0].ok is not None, f"status query refused: {replies[0].err}; {rig_report(rig, session)}"
 
     ask()
     assert not unanswered, f"{len(unanswered)} queries got no reply, e.g. {unanswered[:3]}"
@@ -277,7 +292,10 @@ def test_metrics_flow_after_the_fuzz(rig: LoopbackRig, session: zenoh.Session) -
     list(session.get(f"graspq/{RIG}/quality/params", payload=msgpack.packb(TEMPLATES["quality/params"]),
                      encoding=zenoh.Encoding(ENCODING), timeout=REPLY_TIMEOUT))  # fmt: skip
     with MetricsLog(session, RIG) as metrics:  # the session is the module's: end the subscriber here
-        wait_for(lambda: metrics.count() > 10, timeout=30)
+        try:
+            wait_for(lambda: metrics.count() > 10, timeout=30)
+        except TimeoutError:
+            pytest.fail(f"{metrics.count()} metrics in 30 s after the fuzz; {rig_report(rig, session)}")
         # still flowing, not stopped: a starved simulated rig runs slower than the 100 Hz it is
         # set to (beside two CPU hogs its world ran at a quarter of real time: 10 metrics a second)
         assert metrics.rate(3.0) > 2

@@ -150,6 +150,7 @@ def test_a_stamp_an_hour_ahead_does_not_stop_the_metrics(rig: LoopbackRig, strea
         pub.put(ahead(stream, time.time() + 3600.0, newest_seq(session, full)))
         time.sleep(1.0)
         after = metrics.rate(3.0)
+        during = quality_status(rig)  # says which stream held the metrics up, if any
         # running again within seconds (a busy host can make a stream stale for a moment: that
         # passes; the bug was a state that never came back, with ages an hour off)
         states: list[dict[str, Any]] = []
@@ -164,7 +165,8 @@ def test_a_stamp_an_hour_ahead_does_not_stop_the_metrics(rig: LoopbackRig, strea
             pytest.fail(f"quality not running 15 s after the sample: {states[-1]['state']}: {states[-1]['detail']}")
         status = states[-1]
     assert after >= 0.5 * before, (
-        f"metrics {before:.1f} Hz before, {after:.1f} Hz after one {stream} sample an hour ahead"
+        f"metrics {before:.1f} Hz before, {after:.1f} Hz after one {stream} sample an hour ahead; quality then"
+        f" {during['state']}: {during['detail']}; dropped {during['counters']['dropped']}"
     )
     dropped = status["counters"]["dropped"]
     grown = {r: n - dropped_before.get(r, 0) for r, n in dropped.items() if n > dropped_before.get(r, 0)}
