@@ -270,6 +270,11 @@ class Service(Closeable):
             self._extra[name] = provider
 
     def status(self) -> dict[str, Any]:
+        with self._lock:  # a field may be added on another thread while this reads them
+            providers = list(self._extra.items())
+        # the service's own fields before the state: a field shown only in a state (the tactile
+        # sign check, while degraded) then never comes with the state before it
+        extra = {name: provider() for name, provider in providers}
         with self._lock:
             out: dict[str, Any] = {
                 "v": VERSION,
@@ -282,13 +287,11 @@ class Service(Closeable):
                 "stamp": time.time(),
                 "device": dict(self._device),
             }
-            extra = list(self._extra.items())
         out["counters"] = self.counters.snapshot()
         if self.config.zenoh.streams == "udp" and self._session is not None:
             # where the streams travel now: "udp", or "tcp" when the UDP link did not open (or was lost)
             out["stream_link"] = "udp" if has_udp_link(self._session) else "tcp"
-        for name, provider in extra:
-            out[name] = provider()
+        out.update(extra)
         return out
 
     def _answer_status(self, query: zenoh.Query) -> None:

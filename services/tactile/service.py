@@ -201,7 +201,6 @@ class SignCheck:
         self.signs = signs
         self._since: dict[str, float] = {}
         self.flagged: dict[str, str] = {}
-        self.reported: dict[str, str] = {}  # what status shows: set with the state, never ahead of it
         self._cos = math.cos(math.radians(SIGN_CHECK_ANGLE))
 
     def sign_of(self, finger: str) -> float:
@@ -288,7 +287,8 @@ def main(config: TactileConfig) -> int:
         signs = SignCheck(dict(config.sign))
         svc.add_status("ports", driver.status)
         svc.add_status("tare", tare.status)
-        svc.add_status("sign_check", lambda: dict(signs.reported))
+        # named once the state says so (it is set after the loop over a read's samples)
+        svc.add_status("sign_check", lambda: dict(signs.flagged) if svc.state != "running" else {})
         stack.enter_context(driver)  # opening may set the state: status has its fields by then
         pub = svc.publisher(svc.keys.forces, drop=True)
 
@@ -356,10 +356,6 @@ def _step(
         if signs.flagged:
             svc.set_state("degraded", "; ".join(signs.flagged[f] for f in sorted(signs.flagged)))
         else:
-            signs.reported = {}
             svc.set_state("running")
     elif lead is None:
         svc.set_state("degraded", "no DAQ connected")
-    # Status is read from another thread: a flag is shown only once the state is no longer running.
-    if svc.state != "running":
-        signs.reported = dict(signs.flagged)
