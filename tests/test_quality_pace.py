@@ -9,7 +9,7 @@ from typing import Any
 import pytest
 
 from common.client import Client
-from services.quality.pace import LATE_S, MIN_SHARE, WINDOW, Pace
+from services.quality.pace import LATE_S, MIN_SHARE, NOTE_PERIOD, WINDOW, Pace
 from tests.helpers import client, wait_for
 from tests.test_quality_service import Fake, run_quality, status_of
 
@@ -43,6 +43,29 @@ def test_too_few_metrics_are_named_with_their_rate_and_lateness() -> None:
     why = pace.short(end)
     assert why is not None and "metrics at 30 Hz" in why and "of the 100 Hz the forces allow" in why, why
     assert f"{1000 * 3 * LATE_S:.0f} ms after their force samples" in why, why
+
+
+def test_a_short_rate_sorts_the_ages_at_most_every_note_period() -> None:
+    """A slow service asks short() at every set: the window's ages are sorted again only after
+    NOTE_PERIOD, and the verdict follows them then."""
+    pace = Pace(max_rate=100.0)
+    end = fed(pace, 2 * WINDOW, forces_hz=1000.0, metrics_hz=30.0, age=3 * LATE_S)
+    assert "ms after their force samples" in (pace.short(end) or "")
+    for k in range(int(2 * WINDOW * 30)):  # the window refilled with metrics on time, still 30 Hz
+        t = end + k / 30.0
+        for j in range(33):
+            pace.forces(t + j / 1000.0)
+        pace.metric(t, 0.5 * LATE_S)
+    later = end + 2 * WINDOW
+    sorts = []
+    pace.late = lambda: sorts.append(1) or None  # type: ignore[method-assign]
+    first = pace.short(later)
+    assert first is not None and "ms after" not in first and len(sorts) == 1, first
+    for k in range(1, 20):
+        assert pace.short(later + k * NOTE_PERIOD / 40) is not None
+    assert len(sorts) == 1
+    pace.short(later + NOTE_PERIOD)
+    assert len(sorts) == 2
 
 
 def test_late_metrics_at_their_rate_are_noted_not_short() -> None:

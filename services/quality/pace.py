@@ -33,6 +33,7 @@ class Pace:
         self._start: float | None = None
         self._noted = -1e9  # when the lateness note was made
         self._note: str | None = None
+        self._late: tuple[float, float | None] = (-1e9, None)  # (when, late()) for short()
 
     def forces(self, now: float) -> None:
         if self._start is None:
@@ -83,7 +84,9 @@ class Pace:
         if allowed <= 0 or rate >= MIN_SHARE * allowed:
             return None
         why = f"metrics at {rate:.0f} Hz, {100 * rate / allowed:.0f} % of the {allowed:.0f} Hz the forces allow"
-        late = self.late()
+        if now - self._late[0] >= NOTE_PERIOD:  # a sort of the window: not at every set of a slow service
+            self._late = (now, self.late())
+        late = self._late[1]
         if late is not None:
             why += (
                 f", {1000 * late:.0f} ms after their force samples (p99): the samples come late and in"

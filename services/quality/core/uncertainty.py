@@ -37,6 +37,7 @@ from scipy.stats import binom, binomtest
 
 from . import inner_hull
 from .batch import _run
+from .jit import kernel
 from .lrw import VALUES, GraspQuality, QualityError, grasp_quality, wanted_bits
 from .wrenches import Array, as_rows
 
@@ -132,62 +133,106 @@ def deltas(
     ``receivers`` (r, 3): origins of the tracked receivers in the object frame (default one, at
     the origin), each one's errors moving the hand as a rigid body about it; tangents as for
     ``grasp_quality`` (NaN rows: the default rule). Formulas: docs/quality.md, "Uncertainty".
-    Plain floats, a contact at a time: for three or four contacts numpy's per-call cost was most
-    of the time.
+    The per-contact part is compiled (``_deltas``): in plain Python it was most of the band's
+    cost on a 1 kHz set.
     """
+    points = np.ascontiguousarray(positions, dtype=np.float64).reshape(-1, 3)
+    n = points.shape[0]
+    rcv = _ORIGIN if receivers is None else np.ascontiguousarray(receivers, dtype=np.float64).reshape(-1, 3)
+    settings = _settings(model, float(mu), int(edges), float(rho), float(dome_radius), rcv.shape[0])
+    sizes = np.zeros(n) if magnitudes is None else np.ascontiguousarray(magnitudes, dtype=np.float64).reshape(n)
+    ts = _NO_TANGENTS if tangents is None else np.ascontiguousarray(tangents, dtype=np.float64).reshape(n, 3)
+    out = _deltas(
+        points, np.ascontiguousarray(axes, dtype=np.float64).reshape(n, 3), sizes, ts, rcv,
+        np.ascontiguousarray(reference, dtype=np.float64).reshape(3), settings,
+    )  # fmt: skip
+    return out[:, 0].tolist(), (None if magnitudes is None else out[:, 1].tolist())
+
+
+# shared, never written (a read-only array would be one more type for numba to compile for)
+_ORIGIN = np.zeros((1, 3))  # the one receiver's origin by default
+_NO_TANGENTS = np.zeros((0, 3))  # every contact on the default rule
+
+
+@functools.lru_cache(maxsize=64)
+def _settings(model: ErrorModel, mu: float, edges: int, rho: float, dome_radius: float, receivers: int) -> Array:
+    """The per-grasp constants of ``_deltas`` (the same for every set while the params hold)."""
     k = model.k
-    rcv = [(0.0, 0.0, 0.0)] if receivers is None else [tuple(r) for r in np.asarray(receivers).reshape(-1, 3).tolist()]
-    ref = np.asarray(reference, dtype=np.float64).reshape(3).tolist()
-    turn = k * math.radians(model.tracker_orientation_deg)
-    position = k * (model.dome + model.kinematics + model.reference + len(rcv) * model.tracker_position)
     # friction: the cone half-angle theta = atan(mu) moves by at most d_theta
     theta, top = math.atan(mu), math.atan(mu + k * model.dmu)
     d_theta = max(top - theta, theta - math.atan(max(0.0, mu - k * model.dmu)))
     sin_top = math.sin(top)
-    spin = 2.0 * sin_top * math.sin(math.pi / (2.0 * edges))
-    tilt = 2.0 * math.sin(d_theta / 2.0)
-    sizes = [0.0] * len(positions) if magnitudes is None else np.asarray(magnitudes).reshape(-1).tolist()
-    ts = None if tangents is None else np.asarray(tangents, dtype=np.float64).reshape(-1, 3).tolist()
-    unit: list[float] = []
-    measured: list[float] = []
-    for i, (p, a) in enumerate(zip(np.asarray(positions).tolist(), np.asarray(axes).tolist(), strict=True)):
+    return np.array(
+        [
+            k * math.radians(model.tracker_orientation_deg),  # turn
+            k * (model.dome + model.kinematics + model.reference + receivers * model.tracker_position),  # position
+            sin_top,
+            2.0 * sin_top * math.sin(math.pi / (2.0 * edges)),  # spin
+            2.0 * math.sin(d_theta / 2.0),  # tilt
+            k,
+            math.sqrt(3.0) * model.force_noise,
+            model.gain,
+            k * math.radians(model.direction_deg),
+            dome_radius,
+            rho,
+        ]
+    )
+
+
+@kernel
+def _deltas(
+    positions: Array, axes: Array, sizes: Array, tangents: Array, receivers: Array, ref: Array, settings: Array
+) -> Array:
+    """(n, 2): delta_i of the unit and of the measured case (``deltas``; settings as it packs them)."""
+    turn, position, sin_top, spin, tilt, k, noise, gain, direction, dome_radius, rho = settings
+    n, r = positions.shape[0], receivers.shape[0]
+    out = np.zeros((n, 2))
+    for i in range(n):
         s = sizes[i]
         # force error |dF| <= k (sqrt(3) noise + gain |F|), and the direction error it adds
-        d_force = k * (math.sqrt(3.0) * model.force_noise + model.gain * s) if s > 0.0 else 0.0
+        d_force = k * (noise + gain * s) if s > 0.0 else 0.0
         induced = (math.asin(d_force / s) if d_force < s else math.pi) if s > 0.0 else 0.0
-        phi_sensor = min(k * math.radians(model.direction_deg) + induced, math.pi)
-        phi = min(phi_sensor + len(rcv) * turn, math.pi)
+        phi_sensor = min(direction + induced, math.pi)
+        phi = min(phi_sensor + r * turn, math.pi)
         d1 = 2.0 * math.sin(phi / 2.0)  # how far the unit axis e1 can move
         # position: dome, kinematics, reference, the dome point moved by the sensor's direction
         # error, each receiver's translation and its rotation about the receiver
-        lever = sum(math.dist(p, c) for c in rcv)
+        lever = 0.0
+        for c in range(r):
+            lever += _dist(positions[i], receivers[c])
         d_pos = position + 2.0 * dome_radius * math.sin(phi_sensor / 2.0) + turn * lever
         # primitive forces: a rotation of the pyramid by <= phi plus a spin about the new axis,
         # which the m-fold symmetry keeps within pi/m (always valid), or, where the basis rule
         # cannot switch within the cone, the rule's own sensitivity: e2 = normalise(v) with
         # |dv| <= c d1 moves by <= 2 c d1 / |v| (c = 1 for e1 x a, 2 for a given tangent)
+        a = axes[i]
         norm = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
-        e = (a[0] / norm, a[1] / norm, a[2] / norm)
-        t = ts[i] if ts is not None and all(math.isfinite(x) for x in ts[i]) else None
-        if t is None:
-            switch = abs(abs(e[0]) - _SWITCH) <= d1
-            v_len, factor = math.sqrt(max(0.0, 1.0 - (e[1] if abs(e[0]) >= _SWITCH else e[0]) ** 2)), 1.0
+        e0, e1, e2 = a[0] / norm, a[1] / norm, a[2] / norm
+        t = tangents[i] if tangents.shape[0] > 0 else axes[i]
+        if tangents.shape[0] == 0 or not (math.isfinite(t[0]) and math.isfinite(t[1]) and math.isfinite(t[2])):
+            switch = abs(abs(e0) - _SWITCH) <= d1
+            v_len, factor = math.sqrt(max(0.0, 1.0 - (e1 if abs(e0) >= _SWITCH else e0) ** 2)), 1.0
         else:
             switch, factor = False, 2.0
-            cross = np.cross(e, t)
-            v_len = float(np.linalg.norm(cross) / np.linalg.norm(t))
+            x, y, z = e1 * t[2] - e2 * t[1], e2 * t[0] - e0 * t[2], e0 * t[1] - e1 * t[0]
+            v_len = math.sqrt(x * x + y * y + z * z) / math.sqrt(t[0] * t[0] + t[1] * t[1] + t[2] * t[2])
         d_f = d1 + spin
         if not switch and v_len > 0.0:
             d2 = min(2.0, 2.0 * factor * d1 / v_len)
             d_f = min(d_f, d1 + sin_top * math.sqrt(d2 * d2 + (d1 + d2) ** 2))
         d_f = min(d_f + tilt, 2.0)
         # wrench w = [f; rho r x f]: |dw| <= sqrt(df^2 + rho^2 (dr + |r| df)^2) for a unit f
-        r = math.dist(p, ref)
-        du = math.sqrt(d_f * d_f + (rho * (d_pos + r * d_f)) ** 2)
-        unit.append(du)
-        reach = math.sqrt(1.0 + (rho * (r + d_pos)) ** 2)
-        measured.append(d_force * reach + s * du if s > 0.0 else 0.0)
-    return unit, (None if magnitudes is None else measured)
+        arm = _dist(positions[i], ref)
+        du = math.sqrt(d_f * d_f + (rho * (d_pos + arm * d_f)) ** 2)
+        out[i, 0] = du
+        reach = math.sqrt(1.0 + (rho * (arm + d_pos)) ** 2)
+        out[i, 1] = d_force * reach + s * du if s > 0.0 else 0.0
+    return out
+
+
+@kernel
+def _dist(p: Array, q: Array) -> float:
+    return math.sqrt((p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 + (p[2] - q[2]) ** 2)
 
 
 def lower_bounds(case: Mapping[str, Any], delta: Sequence[float]) -> dict[str, float]:
