@@ -142,7 +142,7 @@ def test_the_search_is_not_attempted_beyond_its_contact_limit():
     args = (p, axes, np.full((n, 3), np.nan), 0.5, 6, 10.0, reference, np.stack([np.ones(n), mags]))
     both = lrw.WANT_Q | lrw.WANT_Q_SUM
     assert lrw._core(*args, inner_hull.MAX_POINTS, both)[0].all()  # the hull alone scores this grasp
-    q, q_sum, closed, unresolved, _ = lrw._core(*args, 1, both)  # a hull that fails at once
+    q, q_sum, closed, unresolved, _, _ = lrw._core(*args, 1, both)  # a hull that fails at once
     assert unresolved.all() and not closed.any() and not q.any() and not q_sum.any()
     with pytest.raises(lrw.QualityError, match=f"at most {lrw.SEARCH_MAX_CONTACTS} contacts, got {n}"):
         grasp_quality(p, axes, 0.5, 6, rho=10.0, reference=reference, method="search")
@@ -181,7 +181,7 @@ def test_the_near_coplanar_grasp_is_repaired_not_searched():
     p, axes, mu, m = args
     weights = np.stack([np.ones(len(p)), kw["magnitudes"]])
     both = lrw.WANT_Q | lrw.WANT_Q_SUM
-    q, q_sum, closed, unresolved, fallbacks = lrw._core(
+    q, q_sum, closed, unresolved, fallbacks, _ = lrw._core(
         p, axes, np.full(p.shape, np.nan), mu, m, kw["rho"], kw["reference"], weights, inner_hull.MAX_POINTS, both
     )
     assert closed.all() and not unresolved.any()

@@ -61,7 +61,7 @@ def _run(positions, axes, tangents, weights, counts, rows, mu, m, rho, reference
         q, q_sum, closed, unresolved, fallbacks, work = _core_in(
             work, np.ascontiguousarray(positions[b, :k]), np.ascontiguousarray(axes[b, :k]),
             np.ascontiguousarray(tangents[b, :k]), mu[b], m, rho, np.ascontiguousarray(reference[b]), w,
-            max_points, wanted,
+            max_points, wanted, np.empty((ncase, 2, 6)),
         )  # fmt: skip
         a = 0
         for c in range(2):

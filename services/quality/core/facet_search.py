@@ -138,7 +138,9 @@ def _face_passes(u: np.ndarray, funcs: np.ndarray, c: int, dm1: int, j: int, tol
 def _offer(
     u: np.ndarray, mode: int, points: np.ndarray, weights: np.ndarray, best: np.ndarray, vals: np.ndarray
 ) -> None:
-    """Lower the running minima ``best`` to the support value(s) of unit candidate u.
+    """Lower the running minima ``best`` to the support value(s) of unit candidate u, and keep the
+    unit direction that gave each new minimum in ``vals[C + 6 c : C + 6 c + 6]`` (the first C
+    entries are scratch).
 
     Minkowski: points (n, m, 6) unit primitives, weights (C, n): sum_i w_ci max(0, max_j u.p_ij).
     Union: points (1, N, 6) scaled primitives, u = (u6, t): max(0, max_j u6.p_j) / |u6| (unusable
@@ -161,7 +163,10 @@ def _offer(
             top = max(top, c)
             if top >= limit:
                 return
-        best[0] = min(best[0], top / norm)
+        if top / norm < best[0]:
+            best[0] = top / norm
+            for t in range(6):
+                vals[1 + t] = u[t] / norm
         return
     ncase = weights.shape[0]
     for c in range(ncase):
@@ -180,7 +185,10 @@ def _offer(
         if done:
             return
     for c in range(ncase):
-        best[c] = min(best[c], vals[c])
+        if vals[c] < best[c]:
+            best[c] = vals[c]
+            for t in range(6):
+                vals[ncase + 6 * c + t] = u[t]
 
 
 @kernel
@@ -318,7 +326,8 @@ def search(
     slack,
     best,  # (C,) in/out: running minima
 ):
-    """Minimum support value over the facet candidates of every assignment (see the module doc)."""
+    """Minimum support value over the facet candidates of every assignment (see the module doc);
+    returns (C, 6) the unit direction of each case's minimum (NaN where no candidate lowered it)."""
     n, _, width, _, dim = dirs.shape
     total = dim - 1
     nf = funcs.shape[3]
@@ -345,7 +354,7 @@ def search(
     fbase = np.zeros(max_lev + 1, np.int64)
     idx = np.zeros(max_lev + 1, np.int64)
     u = np.zeros(dim)
-    vals = np.zeros(ncase)
+    vals = np.full(7 * ncase, np.nan)  # scratch (C), then the minimisers (C, 6), see _offer
     # value bound: a lower bound of every candidate's value is linear in u on each level's
     # directions, u.bounds[level, case] (see the module doc)
     bounds = np.zeros((max_lev + 1, ncase, dim))
@@ -418,6 +427,11 @@ def search(
             fbase[level + 1] = f1
             idx[level + 1] = -1
             level += 1
+    out = np.empty((ncase, 6))
+    for cc in range(ncase):
+        for t in range(6):
+            out[cc, t] = vals[ncase + 6 * cc + t]
+    return out
 
 
 @leaf

@@ -126,10 +126,10 @@ def _orthogonalise(basis: np.ndarray, k: int, v: np.ndarray) -> float:
 
 
 @kernel
-def _pool(w: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, float]:
+def _pool(w: np.ndarray, s: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, float]:
     """Points of P to start from, (up to 12 + n m, 6): the support points on the 12 signed axes,
     then every primitive times its weight (the other summands hold the origin); and the least h
-    seen.
+    seen, with its axis in ``direction``.
 
     With one summand (the union) an axis's support point is one of the primitives (times s_0), so
     each point is kept only where it first appears: an axis's point when an earlier axis had the
@@ -145,7 +145,10 @@ def _pool(w: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, float]:
     for q in range(12):
         u[:] = 0.0
         u[q // 2] = 1.0 if q % 2 == 0 else -1.0
-        least = min(least, _support(u, w, s, pool[rows]))
+        h = _support(u, w, s, pool[rows])
+        if h < least:
+            least = h
+            direction[:] = u
         if single:  # the primitive _support took: u.w_0j is exactly +-w_0j[q // 2]
             top, pick = 0.0, -1
             for j in range(m):
@@ -560,12 +563,12 @@ def expand(
     w: np.ndarray, s: np.ndarray, threshold: float, max_points: int, eps_rel: float = EPS_REL
 ) -> tuple[int, float, int]:
     """``expand_in`` in a workspace of its own."""
-    status, value, npts, _ = expand_in(workspace(max_points), w, s, threshold, max_points, eps_rel)
+    status, value, npts, _ = expand_in(workspace(max_points), w, s, threshold, max_points, eps_rel, np.empty(6))
     return status, value, npts
 
 
 @kernel
-def expand_in(work, w: np.ndarray, s: np.ndarray, threshold: float, max_points: int, eps_rel: float):
+def expand_in(work, w: np.ndarray, s: np.ndarray, threshold: float, max_points: int, eps_rel: float, direction):
     """Q of the GWS whose support function is sum_i s_i max(0, max_j u.w_ij).
 
     Parameters
@@ -577,6 +580,7 @@ def expand_in(work, w: np.ndarray, s: np.ndarray, threshold: float, max_points: 
     max_points : cap on the points of the inner hull.
     eps_rel : heights within eps_rel * scale count as "on the plane" (``EPS_REL``, or
         ``RETRY_EPS_REL`` for the retry).
+    direction : (6,) out: the unit vector u of the h(u) returned (NaN when there is none).
 
     Returns
     -------
@@ -585,6 +589,7 @@ def expand_in(work, w: np.ndarray, s: np.ndarray, threshold: float, max_points: 
     work: the workspace, with the hull's arrays as grown (pass it to the next expansion).
     """
     pts, hull = work
+    direction[:] = np.nan
     if pts.shape[0] < max_points + 7:
         pts = np.empty((max_points + 7, 6))
     scale = _scale(w, s)
@@ -592,7 +597,7 @@ def expand_in(work, w: np.ndarray, s: np.ndarray, threshold: float, max_points: 
         return OPEN, 0.0, 0, (pts, hull)
     eps = eps_rel * scale
     fit = FIT_REL * scale
-    pool, best = _pool(w, s)
+    pool, best = _pool(w, s, direction)
     if best <= threshold:
         return OPEN, best, 0, (pts, hull)
     if not _simplex(pool, pts, scale):
@@ -612,7 +617,9 @@ def expand_in(work, w: np.ndarray, s: np.ndarray, threshold: float, max_points: 
         d = hull[2][f, 6]
         u[:] = hull[2][f, :6]
         h = _support(u, w, s, x)
-        best = min(best, h)
+        if h < best:
+            best = h
+            direction[:] = u
         if best <= threshold:
             return OPEN, best, npts, (pts, hull)
         if h - d <= max(STOP_REL * h, eps):

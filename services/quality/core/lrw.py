@@ -78,10 +78,11 @@ class GraspQuality:
 
 @kernel
 def _run_search(faces, mode, extra, points, weights, best):
-    """Every face assignment of the packed ``faces`` (pyramid_faces.py) through ``facet_search.search``."""
+    """Every face assignment of the packed ``faces`` (pyramid_faces.py) through ``facet_search.search``;
+    returns the (C, 6) minimisers it gives."""
     dirs, funcs, counts, face_points = faces
     lev_c, lev_d, lev_n = assignments(dirs.shape[0], dirs.shape[4] - 1)
-    facet_search.search(
+    return facet_search.search(
         dirs, funcs, counts, face_points, lev_c, lev_d, lev_n, extra, mode, points, weights,
         VALID_REL, CANDIDATE_REL, facet_search.SLACK, best,
     )  # fmt: skip
@@ -162,8 +163,9 @@ def _surely_spans(a: Array) -> bool:
 
 
 @kernel
-def _union_case(union, wrenches: Array, scales: Array) -> float:
-    """Q'_LRW search for one case: the contacts with s_i > 0, lifted directions (s_i w_ij, -1)."""
+def _union_case(union, wrenches: Array, scales: Array, direction: Array) -> float:
+    """Q'_LRW search for one case: the contacts with s_i > 0, lifted directions (s_i w_ij, -1);
+    its minimiser in ``direction`` (6,)."""
     dirs, funcs, counts, face_points = union
     n = wrenches.shape[0]
     k = 0
@@ -188,7 +190,7 @@ def _union_case(union, wrenches: Array, scales: Array) -> float:
     extra[0, 6] = 1.0  # t >= 0: the facet lies on the far side of the origin
     best = np.full(1, np.inf)
     faces = (scaled, tests, kept, face_points[:k])
-    _run_search(faces, facet_search.UNION, extra, points, np.ones((1, k)), best)
+    direction[:] = _run_search(faces, facet_search.UNION, extra, points, np.ones((1, k)), best)[0]
     return best[0]
 
 
@@ -212,32 +214,37 @@ def _union_points(wrenches: Array, scales: Array) -> Array:
 
 
 @kernel
-def _hull(work, w, s, threshold, max_points, fallbacks, c):
+def _hull(work, w, s, threshold, max_points, fallbacks, c, direction):
     """``inner_hull.expand_in`` in the workspace ``work``, retried once at ``inner_hull.RETRY_EPS_REL``
     when it fails (marking ``RETRIED`` in fallbacks[c]): the retry costs what the first try did,
     the search it spares up to (2m)^(n-2) times more. max_points 0: FAILED at once (the search
-    alone). Returns the status, the value and the workspace (grown, for the next expansion)."""
+    alone). Returns the status, the value and the workspace (grown, for the next expansion); the
+    value's minimiser in ``direction`` (6,)."""
     if max_points <= 0:
         return inner_hull.FAILED, 0.0, work
-    status, value, _, work = inner_hull.expand_in(work, w, s, threshold, max_points, inner_hull.EPS_REL)
+    status, value, _, work = inner_hull.expand_in(work, w, s, threshold, max_points, inner_hull.EPS_REL, direction)
     if status == inner_hull.FAILED:
         fallbacks[c] |= RETRIED
-        status, value, _, work = inner_hull.expand_in(work, w, s, threshold, max_points, inner_hull.RETRY_EPS_REL)
+        status, value, _, work = inner_hull.expand_in(
+            work, w, s, threshold, max_points, inner_hull.RETRY_EPS_REL, direction
+        )
     return status, value, work
 
 
 @kernel
 def _core(positions, axes, tangents, mu, m, rho, reference, weights, max_points, wanted):
-    """``_core_in`` in a workspace of its own: the same values, without the workspace."""
+    """``_core_in`` in a workspace of its own: the same values, without the workspace, and the
+    minimisers (C, 2, 6)."""
+    directions = np.full((weights.shape[0], 2, 6), np.nan)
     q, q_sum, closed, unresolved, fallbacks, _ = _core_in(
         inner_hull.workspace(max(max_points, 0)), positions, axes, tangents, mu, m, rho, reference, weights,
-        max_points, wanted,
+        max_points, wanted, directions,
     )  # fmt: skip
-    return q, q_sum, closed, unresolved, fallbacks
+    return q, q_sum, closed, unresolved, fallbacks, directions
 
 
 @kernel
-def _core_in(work, positions, axes, tangents, mu, m, rho, reference, weights, max_points, wanted):
+def _core_in(work, positions, axes, tangents, mu, m, rho, reference, weights, max_points, wanted, directions):
     """Q_LRW, Q'_LRW, force closure, "unresolved" and the fallbacks used of every case (rows of
     weights (C, n), s_i >= 0), for the values in ``wanted`` (bits ``WANT_Q``, ``WANT_Q_SUM``; a
     value not asked for is NaN).
@@ -256,7 +263,10 @@ def _core_in(work, positions, axes, tangents, mu, m, rho, reference, weights, ma
     differ only where Q is within n times the threshold (1e-9 of the scale).
 
     ``work`` is an ``inner_hull.workspace`` that every expansion here uses in turn; it is returned
-    last (grown, for the next grasp), after the values.
+    last (grown, for the next grasp), after the values. ``directions`` (C, 2, 6) out: for each
+    case the unit vector u at which h(u) gave Q_LRW ([c, 0]) and Q'_LRW ([c, 1]): the normal of
+    the facet nearest to the origin, for the first-order sigma (``sensitivity.py``); NaN where
+    none was found, and of no use for a case without force closure.
     """
     frames = frames_of(axes, tangents)
     forces = forces_of(frames, mu, m)
@@ -289,8 +299,9 @@ def _core_in(work, positions, axes, tangents, mu, m, rho, reference, weights, ma
         threshold[c] = FORCE_CLOSURE_REL * top * largest
         if not wanted & WANT_Q:  # Q' only: the union decides force closure (see above)
             status, value, work = _hull(
-                work, _union_points(wrenches, weights[c]), np.ones(1), threshold[c], max_points, fallbacks, c
-            )
+                work, _union_points(wrenches, weights[c]), np.ones(1), threshold[c], max_points, fallbacks, c,
+                directions[c, 1],
+            )  # fmt: skip
             union[c] = 1 if status == inner_hull.DONE else 2
             if status == inner_hull.DONE:
                 closed[c], q_sum[c] = True, value
@@ -298,7 +309,9 @@ def _core_in(work, positions, axes, tangents, mu, m, rho, reference, weights, ma
             if status == inner_hull.OPEN:
                 continue
         if hull_first:
-            status, value, work = _hull(work, wrenches, weights[c], threshold[c], max_points, fallbacks, c)
+            status, value, work = _hull(
+                work, wrenches, weights[c], threshold[c], max_points, fallbacks, c, directions[c, 0]
+            )
             if status == inner_hull.DONE:
                 closed[c], q[c] = True, value
                 continue
@@ -313,9 +326,10 @@ def _core_in(work, positions, axes, tangents, mu, m, rho, reference, weights, ma
         cases = np.array(searched)
         best = np.full(len(searched), np.inf)
         faces = minkowski_faces(maps, forces, frames)
-        _run_search(faces, facet_search.MINKOWSKI, np.zeros((0, 6)), wrenches, weights[cases], best)
+        found = _run_search(faces, facet_search.MINKOWSKI, np.zeros((0, 6)), wrenches, weights[cases], best)
         for a in range(len(searched)):
             c = cases[a]
+            directions[c, 0] = found[a]
             if hull_first:
                 fallbacks[c] |= SEARCHED_Q
             if best[a] > threshold[c]:
@@ -327,8 +341,9 @@ def _core_in(work, positions, axes, tangents, mu, m, rho, reference, weights, ma
         status, value = inner_hull.FAILED, 0.0
         if union[c] == 0:  # the hull is the faster for the union at every size measured
             status, value, work = _hull(
-                work, _union_points(wrenches, weights[c]), np.ones(1), 0.0, max_points, fallbacks, c
-            )
+                work, _union_points(wrenches, weights[c]), np.ones(1), 0.0, max_points, fallbacks, c,
+                directions[c, 1],
+            )  # fmt: skip
         if status == inner_hull.DONE:
             q_sum[c] = value
         elif n > SEARCH_MAX_CONTACTS:
@@ -340,7 +355,7 @@ def _core_in(work, positions, axes, tangents, mu, m, rho, reference, weights, ma
         for c in range(ncase):
             if search_sum[c]:
                 fallbacks[c] |= SEARCHED_Q_SUM
-                q_sum[c] = _union_case(lifted, wrenches, weights[c])
+                q_sum[c] = _union_case(lifted, wrenches, weights[c], directions[c, 1])
     if not wanted & WANT_Q:
         q[:] = np.nan
     if not wanted & WANT_Q_SUM:
@@ -406,7 +421,7 @@ def grasp_quality(
     weights = np.ones((1 if magnitudes is None else 2, n))  # case A, and case B
     if magnitudes is not None:
         weights[1] = np.asarray(magnitudes, dtype=np.float64).reshape(n)
-    q, q_sum, closed, unresolved, _ = _core(
+    q, q_sum, closed, unresolved, _, _ = _core(
         points, as_rows(axes, n), as_rows(tangents, n), float(mu), int(m), float(rho), np.ascontiguousarray(ref),
         weights, inner_hull.MAX_POINTS if method == "hull" else 0, wanted,
     )  # fmt: skip

@@ -9,10 +9,11 @@ bound is ``k`` (default 3) times that RMS. The formulas are in docs/quality.md, 
   delta_i). ``deltas`` bounds delta_i from the position, direction, magnitude, friction and
   reference errors, so q_lo = max(0, Q - sum delta) (or Q' - max delta) holds for every error
   inside the bounds. Cheap (numpy on n rows), for every set.
-* ``first_order``: sigma from the gradient of Q, taken by finite differences of the core (which
-  exposes neither its minimising direction nor its facet), one step each way per input; each
-  input's slope is the steeper of the two, so a kink (facets that nearly tie) counts its larger
-  side. About 12 n + 2 core calls: for the decimated rate, not every set.
+* ``first_order``: sigma from the gradient of Q, from the facet of Q's minimiser
+  (``sensitivity.py``: one core call, two more per value to see a facet that nearly ties), or,
+  where that does not settle it, by finite differences of the core, one step each way per input,
+  each input's slope the steeper of the two, so a kink (facets that nearly tie) counts its larger
+  side (12 n + 2 core calls). For the decimated rate, not every set.
 * ``monte_carlo``: N perturbed grasps (Gaussian errors clipped to their bounds, so every sample
   lies inside them and above q_lo): mean, std, a distribution-free q05 (the sample minimum for
   N = 59) and the probability of force closure with its Wilson interval. ``Draws`` keeps the
@@ -39,12 +40,16 @@ from . import inner_hull
 from .batch import _run
 from .jit import kernel
 from .lrw import VALUES, GraspQuality, QualityError, grasp_quality, wanted_bits
+from .sensitivity import Slopes, slopes
 from .wrenches import Array, as_rows
 
 CASES = ("unit", "measured")
 MODELS = ("q_lrw", "q_lrw_sum")
 #: the nice value of the Monte Carlo thread (``Decimated``), over the service's own
 BAND_NICE = 10
+#: a value's change one step either way along its gradient may differ from its facet's slopes by
+#: this much (relative) before another facet is taken to take over within the step (``_kinked``)
+KINK_REL = 1e-3
 #: the default-rule pyramid basis switches its helper axis at |e1_x| = 0.9 (wrenches.py)
 _SWITCH = 0.9
 
@@ -295,10 +300,15 @@ def _values(q: GraspQuality) -> Array:
     return out
 
 
-def _many(grasp: Grasp, positions: Array, axes: Array, magnitudes: Array | None, mu: Array, reference: Array) -> Array:
+def _many(
+    grasp: Grasp, positions: Array, axes: Array, magnitudes: Array | None, mu: Array, reference: Array,
+    cases: NDArray[np.bool_] | None = None, values: tuple[str, ...] = VALUES,
+) -> Array:  # fmt: skip
     """(N, 2, 3) ``_values`` of N variants of ``grasp`` (positions, axes (N, n, 3), magnitudes (N, n)
     or None, mu (N,), reference (N, 3)): what ``grasp.quality`` gives each, from the same compiled
-    code in one call that releases the GIL, so the Monte Carlo thread does not hold up the metrics."""
+    code in one call that releases the GIL, so the Monte Carlo thread does not hold up the metrics.
+    ``cases`` (N, 2): which cases to score of each (default: unit, and measured with magnitudes),
+    ``values``: which values (as for ``grasp_quality``); those not scored are NaN."""
     size, n = positions.shape[0], positions.shape[1]
     weights = np.ones((size, 2, n))
     rows = np.zeros((size, 2), np.bool_)
@@ -306,13 +316,15 @@ def _many(grasp: Grasp, positions: Array, axes: Array, magnitudes: Array | None,
     if magnitudes is not None:
         weights[:, 1] = magnitudes
         rows[:, 1] = True
+    if cases is not None:
+        rows &= cases
     tangents = np.ascontiguousarray(np.broadcast_to(as_rows(grasp.tangents, n), (size, n, 3)))
     counts = np.full(size, n, np.int64)
     raw = np.full((size, 2, 4), np.nan)
     _run(
         np.ascontiguousarray(positions, dtype=np.float64), np.ascontiguousarray(axes, dtype=np.float64), tangents,
         weights, counts, rows, np.ascontiguousarray(mu, dtype=np.float64), int(grasp.edges), float(grasp.rho),
-        np.ascontiguousarray(reference, dtype=np.float64), wanted_bits(VALUES), inner_hull.MAX_POINTS, 0, size, raw,
+        np.ascontiguousarray(reference, dtype=np.float64), wanted_bits(values), inner_hull.MAX_POINTS, 0, size, raw,
     )  # fmt: skip
     if (counts < 0).any():
         raise QualityError(f"the expanding hull failed for a perturbed grasp of {n} contacts")
@@ -494,20 +506,98 @@ def _slopes(base: Array, up: Array, down: Array, step: Array | float) -> Array:
 def first_order(grasp: Grasp, model: ErrorModel, base: GraspQuality | None = None) -> Array:
     """(2, 2) first-order standard deviations of (unit, measured) x (q_lrw, q_lrw_sum).
 
-    Gradients by finite differences of the core on each contact's position and force (or axis)
-    and on mu, each one step either way (``_slopes``); the other inputs follow by the chain
-    rule: the dome point moves with the force direction, a receiver's rigid error moves every
-    contact and force, the reference moves against the contacts. Each error's variance is its
-    RMS squared (spread over its axes); independent errors add."""
-    b = _values(grasp.quality() if base is None else base)[:, :2]
+    Gradients on each contact's position and force (or axis) and on mu from the facet that gives
+    each value (``sensitivity.slopes``: one core call), or, where that facet's weights are not
+    unique, by finite differences of the core, each one step either way (``_slopes``; ``base``:
+    the grasp's values, when known). The other inputs follow by the chain rule: the dome point
+    moves with the force direction, a receiver's rigid error moves every contact and force, the
+    reference moves against the contacts. Each error's variance is its RMS squared (spread over
+    its axes); independent errors add."""
     n = grasp.positions.shape[0]
     has = np.zeros(n, bool) if grasp.magnitudes is None else np.asarray(grasp.magnitudes) > 0.0
     force = _unit_rows(grasp.axes) * (np.asarray(grasp.magnitudes)[:, None] if grasp.magnitudes is not None else 1.0)
     force = np.where(has[:, None], force, _unit_rows(grasp.axes))  # no force: vary the unit axis
-    size = np.linalg.norm(force, axis=1)
     h_pos = 1e-6 * max(1.0, float(np.max(np.abs(grasp.positions))))
-    h_force = 1e-6 * size
+    h_force = 1e-6 * np.linalg.norm(force, axis=1)
     h_mu = 1e-6 * max(grasp.mu, 1e-3)
+    found = slopes(
+        np.ascontiguousarray(grasp.positions, dtype=np.float64), np.ascontiguousarray(force), has,
+        grasp.magnitudes is not None, grasp.mu, grasp.edges, grasp.rho, grasp.reference, grasp.tangents,
+        (h_force, h_mu),
+    )  # fmt: skip
+    if found is None or _kinked(grasp, force, has, found, (h_pos, h_force, h_mu)):
+        g_pos, g_force, g_mu = _differences(grasp, base, force, has, (h_pos, h_force, h_mu))
+    else:
+        g_pos, g_force, g_mu = found.g_pos, found.g_force, found.g_mu
+    return _sigma(grasp, model, force, has, g_pos, g_force, g_mu)
+
+
+def _variants(grasp: Grasp, force: Array, count: int) -> tuple[Array, Array, Array | None, Array]:
+    """``count`` copies of the grasp's positions, forces (as the axes), magnitudes and mu, to move."""
+    positions = np.repeat(np.asarray(grasp.positions, dtype=np.float64)[None], count, axis=0)
+    axes = np.repeat(force[None], count, axis=0)
+    mags = None if grasp.magnitudes is None else np.repeat(np.asarray(grasp.magnitudes, np.float64)[None], count, 0)
+    return positions, axes, mags, np.full(count, float(grasp.mu))
+
+
+def _kinked(
+    grasp: Grasp, force: Array, has: NDArray[np.bool_], found: Slopes, steps: tuple[float, Array, float]
+) -> bool:
+    """Whether another facet takes over within a step of any value's minimiser: the core's values
+    one step each way along the value's own gradient (steps in units of ``steps``) against the
+    slopes of its facet there (``Sides.along``). Two core calls per value, in one batch; a facet
+    that nearly ties is then seen as the finite differences would see it."""
+    h_pos, h_force, h_mu = steps
+    keys: list[tuple[int, int]] = []
+    moves: list[tuple[Array, Array, float]] = []
+    for c, k in found.sides:
+        # the gradient in units of the steps, made a unit vector, then back in the inputs' units
+        a_pos, a_force = found.g_pos[:, :, c, k] * h_pos, found.g_force[:, :, c, k] * h_force[:, None]
+        a_mu = float(found.g_mu[c, k]) * h_mu
+        size = math.sqrt(float(np.sum(a_pos**2) + np.sum(a_force**2)) + a_mu**2)
+        if size > 0.0:
+            keys.append((c, k))
+            moves.append((a_pos / size * h_pos, a_force / size * h_force[:, None], a_mu / size * h_mu))
+    if not keys:
+        return False
+    positions, axes, mags, mus = _variants(grasp, force, 2 * len(keys))
+    for r, (d_pos, d_force, d_mu) in enumerate(moves):
+        for row, sign in ((2 * r, 1.0), (2 * r + 1, -1.0)):
+            positions[row] += sign * d_pos
+            axes[row] += sign * d_force
+            mus[row] += sign * d_mu
+            if mags is not None:
+                mags[row] = np.where(has, np.linalg.norm(axes[row], axis=1), 0.0)
+    reference = np.repeat(np.asarray(grasp.reference, dtype=np.float64).reshape(1, 3), len(mus), axis=0)
+    # each variant scores only its own case and value: one batch per value
+    values = np.full((len(mus), 2, 3), np.nan)
+    for k, name in enumerate(MODELS):
+        mine = np.repeat([key[1] == k for key in keys], 2)
+        if mine.any():
+            cases = np.zeros((int(mine.sum()), 2), np.bool_)
+            cases[np.arange(len(cases)), np.repeat([c for c, kk in keys if kk == k], 2)] = True
+            values[mine] = _many(
+                grasp, positions[mine], axes[mine], None if mags is None else mags[mine], mus[mine], reference[mine],
+                cases, (name,),
+            )  # fmt: skip
+    for r, ((c, k), move) in enumerate(zip(keys, moves, strict=True)):
+        up, down = found.sides[c, k].along(*move)
+        at = found.base[c, k]
+        seen_up, seen_down = values[2 * r, c, k] - at, at - values[2 * r + 1, c, k]
+        tol = KINK_REL * max(abs(up), abs(down)) + 1e-12 * abs(at)
+        if abs(seen_up - up) > tol or abs(seen_down - down) > tol:
+            return True
+    return False
+
+
+def _differences(
+    grasp: Grasp, base: GraspQuality | None, force: Array, has: NDArray[np.bool_], steps: tuple[float, Array, float]
+) -> tuple[Array, Array, Array]:
+    """g_pos (n, 3, 2, 2), g_force (n, 3, 2, 2), g_mu (2, 2) by finite differences of the core:
+    12 n + 2 variants in one batch, each slope the steeper of its sides (``_slopes``)."""
+    h_pos, h_force, h_mu = steps
+    b = _values(grasp.quality() if base is None else base)[:, :2]
+    n = grasp.positions.shape[0]
     # every variant in one batch: per (contact, axis) its position up, down, its force up, down;
     # then mu up, down
     count = 12 * n + 2
@@ -533,6 +623,14 @@ def first_order(grasp: Grasp, model: ErrorModel, base: GraspQuality | None = Non
     g_pos = _slopes(b, by_input[:, :, 0], by_input[:, :, 1], h_pos)
     g_force = _slopes(b, by_input[:, :, 2], by_input[:, :, 3], h_force[:, None])
     g_mu = _slopes(b, values[-2], values[-1], h_mu)
+    return g_pos, g_force, g_mu
+
+
+def _sigma(
+    grasp: Grasp, model: ErrorModel, force: Array, has: NDArray[np.bool_], g_pos: Array, g_force: Array, g_mu: Array
+) -> Array:
+    """``first_order``'s standard deviations from its slopes."""
+    size = np.linalg.norm(force, axis=1)
     var = np.zeros((2, 2))
     e = force / size[:, None]
     across = np.eye(3)[None] - e[:, :, None] * e[:, None, :]  # (n, 3, 3) projection across e_i
