@@ -8,10 +8,13 @@ is 0); for the union, sum lam_ij s_i w_ij over the primitives at the top. By the
 the slope of Q along any input is then sum lam_ij u*.d(s_i w_ij), the facet held. That takes one
 core call and a few small solves, where finite differences of the core take 12 n + 2 calls.
 
-Where the weights are not unique in a way that changes a slope (support points of different fingers
-that are affinely dependent, as in a symmetric grasp), or the core gave no minimiser, ``slopes``
+Where several weights give the foot point, the slopes are the same for all of them when they differ
+only within a finger, and linear along a segment when they differ across two fingers along one
+line (``_weights``): the slope one way is then the greatest over the segment, the other way the
+least. Where they differ in more ways, the solve fails, or the core gave no minimiser, ``slopes``
 returns None and the caller takes finite differences of the core, whose steeper side counts a
-tie's larger slope.
+tie's larger slope. A facet that nearly ties with another is the caller's to see
+(``uncertainty._kinked``).
 """
 
 from __future__ import annotations
@@ -129,7 +132,8 @@ def _extreme(g: Array, h: Array, w: Array) -> Array | None:
     """x maximising w . x subject to g x <= h, for h >= 0 (x = 0 is feasible): the simplex method on
     x = x+ - x- with a slack per row, Bland's rule (the smallest index enters and leaves, so
     degenerate pivots cannot cycle). None when unbounded or not done in ``MAX_PIVOTS``. For the few
-    dozen numbers here a call to scipy's ``linprog`` cost about 1.5 ms, nearly all of it its set-up."""
+    dozen numbers here scipy's ``linprog`` spent several times as long in its set-up
+    (docs/performance.md); a test compares the two."""
     rows, k = g.shape
     t = np.zeros((rows + 1, 2 * k + rows + 1))
     t[:rows, :k], t[:rows, k : 2 * k], t[:rows, 2 * k : -1] = g, -g, np.eye(rows)
