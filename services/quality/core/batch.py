@@ -43,6 +43,7 @@ def _run(positions, axes, tangents, weights, counts, rows, mu, m, rho, reference
     ``counts`` becomes -1 for an unresolved grasp. rows[b, c]: case c is scored for grasp b. One
     hull workspace serves every grasp of the range (``inner_hull.workspace``)."""
     work = inner_hull.workspace(max(max_points, 0))
+    directions = np.empty((2, 2, 6))  # the minimisers, not kept here: one scratch for every grasp
     for b in range(lo, hi):
         k = counts[b]
         if k <= 0:
@@ -61,7 +62,7 @@ def _run(positions, axes, tangents, weights, counts, rows, mu, m, rho, reference
         q, q_sum, closed, unresolved, fallbacks, work = _core_in(
             work, np.ascontiguousarray(positions[b, :k]), np.ascontiguousarray(axes[b, :k]),
             np.ascontiguousarray(tangents[b, :k]), mu[b], m, rho, np.ascontiguousarray(reference[b]), w,
-            max_points, wanted, np.empty((ncase, 2, 6)),
+            max_points, wanted, directions[:ncase],
         )  # fmt: skip
         a = 0
         for c in range(2):
