@@ -31,10 +31,25 @@ def private_state(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
             os.environ[name] = value
 
 
+_compiled = False
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """Compile the quality core before the first test when any collected test needs it, so the
+    compile (a minute or two in a fresh checkout, several on a busy host) does not count against
+    the first such test's timeout (pyproject.toml: a test that took part of it failed beside two
+    CPU-bound processes, and the tests after it with it)."""
+    global _compiled
+    if any(item.get_closest_marker("core") is not None for item in session.items):
+        warm_up()
+        _compiled = True
+
+
 @pytest.fixture(scope="session")
 def compiled_core() -> None:
     """Compile the quality core once, before any test starts a service that would compile it too."""
-    warm_up()
+    if not _compiled:
+        warm_up()
 
 
 @pytest.fixture(autouse=True)
