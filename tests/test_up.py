@@ -156,7 +156,7 @@ def test_the_control_loop_runs_at_a_raised_priority(tmp_path: Path) -> None:
         assert os.getpriority(os.PRIO_PROCESS, hand.pid) == own + NICE["hand"] < own
         assert os.getpriority(os.PRIO_PROCESS, quality.pid) == own
         if group_nice(os.getpid()) is not None:
-            assert group_nice(hand.pid) == own + NICE["hand"] and group_nice(quality.pid) == 0
+            assert group_nice(hand.pid) == NICE["hand"] and group_nice(quality.pid) == 0
     finally:
         rig.close()
     assert hand.poll() is not None and quality.poll() is not None

@@ -55,7 +55,7 @@ def _child_setup(nice: int) -> Callable[[], None]:
         if nice:
             with contextlib.suppress(OSError):
                 os.nice(nice)
-            set_group_nice(os.nice(0))  # the group as the process: as the hand's guardian does
+            set_group_nice(nice)
 
     return setup
 
@@ -158,7 +158,7 @@ class Rig(Closeable):
         wanted = max(-20, os.getpriority(os.PRIO_PROCESS, 0) + NICE.get(name, 0))  # -20: the highest
         with contextlib.suppress(OSError):  # the child may already have gone
             group = group_nice(proc.pid)
-            if os.getpriority(os.PRIO_PROCESS, proc.pid) > wanted or (group is not None and group > wanted):
+            if os.getpriority(os.PRIO_PROCESS, proc.pid) > wanted or (group is not None and group > NICE.get(name, 0)):
                 log.warning("%s runs at normal priority (raising it needs root or CAP_SYS_NICE)", name)
         return proc
 
