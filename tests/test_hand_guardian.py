@@ -13,7 +13,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.priority import group_nice
 from services.hand.guardian import STOP_TIMEOUT_S
 from services.hand.simulator import SlcanSimulator
 from tests.helpers import Proc, client, service_status, wait_for
@@ -97,20 +96,6 @@ def test_sigkill_of_the_guardian_stops_the_service(router: str, hand: SlcanSimul
             took = time_to_zero(hand)
             wait_for(lambda: gone(service), timeout=15)
     print(f"torque zero {took * 1000:.1f} ms after SIGKILL of the guardian")
-
-
-@pytest.mark.skipif(os.geteuid() != 0 or group_nice() is None, reason="needs root and autogroup scheduling")
-def test_the_service_keeps_the_guardians_priority(router: str, hand: SlcanSimulator) -> None:
-    """``nice -n -5 graspq hand``: the service runs in a session of its own, and its autogroup gets
-    the guardian's nice value, or the priority would rank it only within that new group against
-    nothing (common/priority.py)."""
-    args = ["--interface", "slcan", "--channel", hand.path, "--watchdog-periods", "50"]
-    own = os.getpriority(os.PRIO_PROCESS, 0)
-    with Proc("-m", "services.hand", *args, "--connect", router, "--rig", RIG, prefix=("nice", "-n", "-5")) as guardian:
-        service = start_squeezing(router, guardian, hand)
-        with reaped(service):
-            assert os.getpriority(os.PRIO_PROCESS, guardian.pid) == own - 5
-            assert os.getsid(service) == service and group_nice(service) == own - 5
 
 
 def test_sigterm_stops_both_cleanly(router: str, hand: SlcanSimulator) -> None:

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import pytest
 
-from common.priority import group_nice
 from services.world.rig import NICE, ROOT, Rig, quality_settings
 from services.world.scenario import load as load_scenario
 from services.world.scenario import parse as parse_scenario
@@ -144,9 +143,7 @@ def test_bad_flags_name_the_field() -> None:
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="raising a priority needs root")
 def test_the_control_loop_runs_at_a_raised_priority(tmp_path: Path) -> None:
-    """The world (the hand's stand-in) and the hand service get the CPU before the others: their
-    own nice value, and their autogroup's where the kernel has autogroups (each service runs a
-    session of its own, so its group's nice is what ranks it against a busy program elsewhere)."""
+    """The world (the hand's stand-in) and the hand service get the CPU before the others."""
     scenario = load_scenario(str(ROOT / "config/scenarios/paper.yaml"))
     rig = Rig(None, scenario, f"nice{os.getpid()}", free_port(), tmp_path)
     try:
@@ -155,8 +152,6 @@ def test_the_control_loop_runs_at_a_raised_priority(tmp_path: Path) -> None:
         own = os.getpriority(os.PRIO_PROCESS, 0)
         assert os.getpriority(os.PRIO_PROCESS, hand.pid) == own + NICE["hand"] < own
         assert os.getpriority(os.PRIO_PROCESS, quality.pid) == own
-        if group_nice(os.getpid()) is not None:
-            assert group_nice(hand.pid) == NICE["hand"] and group_nice(quality.pid) == 0
     finally:
         rig.close()
     assert hand.poll() is not None and quality.poll() is not None

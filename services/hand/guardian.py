@@ -32,7 +32,6 @@ from types import FrameType
 import can
 import numpy as np
 
-from common.priority import set_group_nice
 from common.service import setup_logging
 
 from . import protocol as p
@@ -166,14 +165,8 @@ def run(config: HandConfig, argv: list[str]) -> int:
         cmd = [sys.executable, "-m", "services.hand", *argv, "--guarded-by", str(os.getpid())]
         cmd += ["--heartbeat-fd", str(beat_end)]
         # its own session: a terminal's Ctrl-C or hang-up, or a kill of this process group,
-        # reaches the guardian, which stops the service in order; the new session's autogroup
-        # gets the guardian's nice value (``nice -n -10 graspq hand``, or graspq up's), which
-        # otherwise would rank the service only within that group (common/priority.py)
-        inherited = os.nice(0)
-        child = subprocess.Popen(
-            cmd, env=env, start_new_session=True, pass_fds=(beat_end,),
-            preexec_fn=None if not inherited else lambda: set_group_nice(inherited),
-        )  # fmt: skip
+        # reaches the guardian, which stops the service in order
+        child = subprocess.Popen(cmd, env=env, start_new_session=True, pass_fds=(beat_end,))
         os.close(beat_end)  # the service holds the only write end: its death is EOF here
         log.info("guardian %d: hand service started (pid %d)", os.getpid(), child.pid)
         if asked:

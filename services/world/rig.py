@@ -21,7 +21,6 @@ import yaml
 
 from common import security
 from common.lifecycle import Closeable, Deadline
-from common.priority import group_nice, set_group_nice
 from services.world.scenario import Scenario
 
 log = logging.getLogger("graspq.up")
@@ -46,16 +45,13 @@ def _die_with_parent() -> None:
 
 def _child_setup(nice: int) -> Callable[[], None]:
     """What the child runs before exec: :func:`_die_with_parent`, then ``nice`` where allowed
-    (a negative one needs root or CAP_SYS_NICE; the caller checks what it got), for the process
-    and for its autogroup: the child starts a session of its own, and with autogroups the group's
-    nice is what ranks it against the host's other programs (common/priority.py)."""
+    (a negative one needs root or CAP_SYS_NICE; the caller checks what it got)."""
 
     def setup() -> None:
         _die_with_parent()
         if nice:
             with contextlib.suppress(OSError):
                 os.nice(nice)
-            set_group_nice(nice)
 
     return setup
 
@@ -157,8 +153,7 @@ class Rig(Closeable):
         log.info("started %s (pid %d)", name, proc.pid)
         wanted = max(-20, os.getpriority(os.PRIO_PROCESS, 0) + NICE.get(name, 0))  # -20: the highest
         with contextlib.suppress(OSError):  # the child may already have gone
-            group = group_nice(proc.pid)
-            if os.getpriority(os.PRIO_PROCESS, proc.pid) > wanted or (group is not None and group > NICE.get(name, 0)):
+            if os.getpriority(os.PRIO_PROCESS, proc.pid) > wanted:
                 log.warning("%s runs at normal priority (raising it needs root or CAP_SYS_NICE)", name)
         return proc
 
