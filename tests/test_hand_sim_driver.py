@@ -258,10 +258,12 @@ def test_set_parsed_far_apart_is_accepted(rig: Rig) -> None:
             return msg
 
         bus.recv = stalled_recv  # type: ignore[method-assign]
-        before = drv.counters["sets"]
+        before, skipped = drv.counters["sets"], drv.counters["behind"]
         sets = read_sets(drv, 12)
         assert stalls[0] == 10
-        assert drv.counters["incomplete_set"] == 0 and drv.counters["sets"] - before == 12
+        # every set assembled was returned, or skipped for a newer one queued behind it
+        assert drv.counters["incomplete_set"] == 0
+        assert drv.counters["sets"] - before == 12 + drv.counters["behind"] - skipped
         sent = set(rig.sim.sent_sets)
         assert all(tuple(int(v) for v in js.raw) in sent for js in sets)
 

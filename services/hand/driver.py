@@ -20,6 +20,7 @@ from common.errors import DeviceError
 from common.lifecycle import Backoff, Closeable, Deadline, Drops
 
 from . import protocol as p
+from .bus import open_bus
 
 log = logging.getLogger(__name__)
 
@@ -33,6 +34,8 @@ STOP_TIMEOUT = 0.05
 _GRACE_FRAMES = 64
 #: periods this driver still listens past a watchdog expiry before the missing set counts as a fault
 _GRACE_PERIODS = 2
+#: at most this many queued position sets are read for the newest before one is returned
+_DRAIN_SETS = 64
 
 
 class DriverError(DeviceError):
@@ -219,7 +222,7 @@ class AllegroDriver(Closeable):
 
     def _open_bus(self) -> None:
         try:
-            self._bus = can.Bus(interface=self.interface, channel=self.channel, bitrate=self.bitrate, **self.bus_kwargs)
+            self._bus = open_bus(self.interface, self.channel, self.bitrate, **self.bus_kwargs)
         except Exception as exc:
             raise BusFault(f"cannot open {self.interface} {self.channel}: {_describe(exc)}") from exc
 
@@ -415,10 +418,17 @@ class AllegroDriver(Closeable):
 
     def read(self, timeout: float) -> JointSet | None:
         """The next complete position set, or None after ``timeout`` s. Never raises on bus
-        trouble: faults are handled here (degraded, zero torque, reopen with backoff)."""
+        trouble: faults are handled here (degraded, zero torque, reopen with backoff).
+
+        Sets already queued behind a complete one waited while this host was busy: the newest of
+        them is returned and the older ones are skipped (counted as ``behind``), so neither the
+        control loop nor the joints stream takes an old set for a fresh one, and a hand that
+        falls silent is seen as soon as the queue is read."""
         if self._closed:
             raise DriverError("driver is closed")
         deadline = Deadline(timeout)
+        newest: JointSet | None = None
+        drained = 0
         while True:
             now = time.monotonic()
             if self._bus is None:
@@ -450,17 +460,23 @@ class AllegroDriver(Closeable):
                     if msg is None:
                         self._fault("watchdog", f"no complete position set for {self.watchdog_s * 1000:.0f} ms")
                         continue
+                elif newest is not None:
+                    msg = self._recv(0.0)
+                    if msg is None:
+                        return newest
                 else:
                     left = deadline.at - now
                     if left <= 0:
                         return None
                     msg = self._recv(min(left, wd_left))
             except BusFault as exc:
+                newest = None
                 self._fault("bus_error", str(exc))
                 continue
             if msg is None:
                 continue
             if msg.is_error_frame:
+                newest = None
                 self._fault("error_frame", f"error frame 0x{msg.arbitration_id:X}")
                 continue
             rec = self._classify(msg)
@@ -470,7 +486,11 @@ class AllegroDriver(Closeable):
                     self._last_set = time.monotonic()
                     self._grace = 0
                     self._retry.reset()
-                    return js
+                    if newest is not None:
+                        self._drops.drop("behind", "position sets were queued: skipped to the newest")
+                    newest, drained = js, drained + 1
+                    if drained >= _DRAIN_SETS:  # a host that cannot keep up still runs its control loop
+                        return newest
 
     def send_torques(self, counts: np.ndarray) -> np.ndarray | None:
         """Clamp 16 torque set-points (counts) to the per-joint limits and send the 4 frames.

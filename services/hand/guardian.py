@@ -35,6 +35,7 @@ import numpy as np
 from common.service import setup_logging
 
 from . import protocol as p
+from .bus import open_bus
 from .heartbeat import HOLDING
 from .service import HandConfig, bus_kwargs
 
@@ -72,12 +73,7 @@ def shutdown_hand(config: HandConfig) -> float | None:
     start = time.monotonic()
     d = config.device_id
     try:
-        bus = can.Bus(
-            interface=config.interface,
-            channel=config.channel,
-            bitrate=config.bitrate,
-            **bus_kwargs(config, config.interface),
-        )
+        bus = open_bus(config.interface, config.channel, config.bitrate, **bus_kwargs(config, config.interface))
     except (can.CanError, OSError, ValueError) as exc:
         log.error("cannot open %s %s to zero the hand: %s", config.interface, config.channel, exc)
         return None
