@@ -290,18 +290,19 @@ def slopes(
             # (``_weights``), and of the two the steeper is taken, as for finite differences
             # a contact moved by dp turns each torque by rho dp x f: the slope rho sum_j lam s f x u_t
             pos = rho * np.einsum("lij,i,ijt->lit", lam, s, np.cross(unit, u[3:]))
-            g_pos[:, :, c, k] = _steeper(pos.max(axis=0), pos.min(axis=0))
+            g_pos[:, :, c, k] = steeper(pos.max(axis=0), pos.min(axis=0))
             sized = resized if c == 1 else np.ones_like(resized)
             sized = np.where(np.logical_or(has[:, None, None], c == 0), sized, 0.0)
             there = sized[..., None] * np.einsum("idsjt,it->idsj", turned, g)  # (n, 3, 2, m)
             change = np.einsum("lij,idsj->lids", lam, there) - here[:, :, None, None]
             forward, backward = change[..., 0] / h_force[:, None], -change[..., 1] / h_force[:, None]
-            g_force[:, :, c, k] = _steeper(forward.max(axis=0), backward.min(axis=0))
+            g_force[:, :, c, k] = steeper(forward.max(axis=0), backward.min(axis=0))
             along = np.einsum("lij,i,aijt,it->la", lam, s, by_mu, g) - here.sum(axis=1)[:, None]
-            g_mu[c, k] = _steeper((along[:, 0] / h_mu).max(), (-along[:, 1] / h_mu).min())
+            g_mu[c, k] = steeper((along[:, 0] / h_mu).max(), (-along[:, 1] / h_mu).min())
             sides[c, k] = Sides(pos, forward, backward, along[:, 0] / h_mu, -along[:, 1] / h_mu)
     return Slopes(g_pos, g_force, g_mu, base, sides)
 
 
-def _steeper(forward: Array, backward: Array) -> Array:
+def steeper(forward: Array, backward: Array) -> Array:
+    """Of each slope's two sides, the steeper (the conservative slope where the sides differ)."""
     return np.where(np.abs(forward) >= np.abs(backward), forward, backward)

@@ -40,7 +40,7 @@ from . import inner_hull
 from .batch import _run
 from .jit import kernel
 from .lrw import VALUES, GraspQuality, QualityError, grasp_quality, wanted_bits
-from .sensitivity import Slopes, slopes
+from .sensitivity import Slopes, slopes, steeper
 from .wrenches import Array, as_rows
 
 CASES = ("unit", "measured")
@@ -499,8 +499,7 @@ def _slopes(base: Array, up: Array, down: Array, step: Array | float) -> Array:
     """Slopes of (case, model) from values one step up and one step down (each (..., 2, 2), step
     broadcast over the leading axes); of each, the steeper side."""
     step = np.asarray(step, dtype=np.float64)[..., None, None]
-    forward, backward = (up - base) / step, (base - down) / step
-    return np.where(np.abs(forward) >= np.abs(backward), forward, backward)
+    return steeper((up - base) / step, (base - down) / step)
 
 
 def first_order(grasp: Grasp, model: ErrorModel, base: GraspQuality | None = None) -> Array:
@@ -601,17 +600,13 @@ def _differences(
     # every variant in one batch: per (contact, axis) its position up, down, its force up, down;
     # then mu up, down
     count = 12 * n + 2
-    positions = np.repeat(grasp.positions[None], count, axis=0)
-    axes = np.repeat(np.asarray(grasp.axes, dtype=np.float64)[None], count, axis=0)
-    mags = None if grasp.magnitudes is None else np.repeat(np.asarray(grasp.magnitudes, np.float64)[None], count, 0)
-    mus = np.full(count, float(grasp.mu))
+    positions, axes, mags, mus = _variants(grasp, force, count)
     for i in range(n):
         for d in range(3):
             v = 4 * (3 * i + d)
             positions[v, i, d] += h_pos
             positions[v + 1, i, d] += -h_pos
             for r, h in ((v + 2, h_force[i]), (v + 3, -h_force[i])):
-                axes[r] = force
                 axes[r, i, d] += h
                 if mags is not None:
                     mags[r] = np.where(has, np.linalg.norm(axes[r], axis=1), 0.0)
