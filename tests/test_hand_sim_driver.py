@@ -105,9 +105,14 @@ def test_startup_reads_info_and_streams_sets(rig: Rig) -> None:
         assert drv.state == "running"
         assert drv.info is not None and drv.info.side == "right" and drv.info.serial == "A0SIM01R"
         assert drv.info.hw_version == 0x0402
-        sets = read_sets(drv, 20)
+        sets = read_sets(drv, 1)
+        skipped = drv.counters["behind"]  # (the sets skipped for the first one are not in the span)
+        sets += read_sets(drv, 19)
         assert rig.sim.periods == (3, 0, 0, 0) and not rig.sim.servo_on
-        assert [s.seq for s in sets] == list(range(sets[0].seq, sets[0].seq + 20))
+        # one set after another, but for those a busy host skipped for a newer one
+        seqs = [s.seq for s in sets]
+        assert np.all(np.diff(seqs) > 0)
+        assert seqs[-1] - seqs[0] == 19 + drv.counters["behind"] - skipped
         np.testing.assert_allclose(sets[-1].position, q, atol=p.RAD_PER_COUNT)
         assert sets[-1].temperature is not None and np.all(sets[-1].temperature == 35)
         assert drv.counters["unknown_id"] == drv.counters["garbled"] == 0
