@@ -1,7 +1,9 @@
 """Hand service rates: joints published over Zenoh by ``graspq hand --sim`` and driver sets over slcan, 5 s each.
 
-The slcan run is repeated beside CPU-bound processes (``--load N``, default 2), as on a busy lab PC.
-``--compare-head`` also runs the driver of the last commit (``git show HEAD:...``) the same way.
+The slcan run is repeated beside CPU-bound processes (``--load N``, default 2), as on a busy lab PC,
+each time beside the same driver on python-can's own slcan bus (one byte per read call: the
+baseline of ``services/hand/bus.py``). ``--compare-head`` also runs the driver of the last commit
+(``git show HEAD:...``) the same way.
 """
 
 from __future__ import annotations
@@ -18,13 +20,15 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import can
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from benchlib import cpu_seconds  # noqa: E402
 
 from common.messages import Joints  # noqa: E402
-from services.hand.driver import AllegroDriver  # noqa: E402
+from services.hand.driver import AllegroDriver, BusFault  # noqa: E402
 from services.hand.service import HandConfig  # noqa: E402
 from tests.helpers import Proc, client, service_status, start_router  # noqa: E402
 
@@ -87,6 +91,16 @@ def head_driver() -> Any:
     return mod.AllegroDriver
 
 
+class StockSlcanDriver(AllegroDriver):
+    """The driver on python-can's own slcan bus, for the baseline."""
+
+    def _open_bus(self) -> None:
+        try:
+            self._bus = can.Bus(interface="slcan", channel=self.channel, bitrate=self.bitrate, **self.bus_kwargs)
+        except Exception as exc:
+            raise BusFault(f"cannot open slcan {self.channel}: {exc}") from exc
+
+
 def bench_slcan(driver_cls: Any = AllegroDriver, label: str = "", load: int = 0) -> None:
     with Proc("-m", "services.hand.simulator", "--slcan") as sim, cpu_hogs(load):
         path = sim.readline(timeout=60)
@@ -104,7 +118,7 @@ def bench_slcan(driver_cls: Any = AllegroDriver, label: str = "", load: int = 0)
                 f"driver CPU {100 * (time.process_time() - c0) / dt:.0f} % of a core, "
                 f"incomplete sets {drv.counters['incomplete_set']}, "
                 f"watchdog faults {drv.counters['watchdog']} ({periods} periods), "
-                f"bus faults {drv.counters['bus_error']}"
+                f"bus faults {drv.counters['bus_error']}, sets skipped for a newer one {drv.counters['behind']}"
             )
 
 
@@ -117,5 +131,6 @@ if __name__ == "__main__":
     old = head_driver() if args.compare_head else None
     for load in (0, args.load):  # each run beside the last commit's, so both see the same host
         bench_slcan(load=load)
+        bench_slcan(StockSlcanDriver, " (python-can's slcan read)", load=load)
         if old is not None:
             bench_slcan(old, " (HEAD)", load=load)
