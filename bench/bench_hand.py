@@ -25,7 +25,7 @@ import can
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from benchlib import cpu_seconds  # noqa: E402
+from benchlib import tree_cpu_seconds  # noqa: E402
 
 from common.messages import Joints  # noqa: E402
 from services.hand.driver import AllegroDriver, BusFault  # noqa: E402
@@ -52,15 +52,15 @@ def bench_service() -> None:
             time.sleep(1.0)
             with lock:
                 stamps.clear()
-            c0, t0 = cpu_seconds(hand.pid), time.monotonic()
+            c0, t0 = tree_cpu_seconds(hand.pid), time.monotonic()
             time.sleep(SECONDS)
-            c1, t1 = cpu_seconds(hand.pid), time.monotonic()
+            c1, t1 = tree_cpu_seconds(hand.pid), time.monotonic()
             with lock:
                 n = len(stamps)
                 span = stamps[-1] - stamps[0] if n > 1 else 0.0
         print(
             f"hand --sim over zenoh: {n / (t1 - t0):.1f} joints msgs/s received (hand clock {n / span:.1f} Hz), "
-            f"service CPU {100 * (c1 - c0) / (t1 - t0):.0f} % of a core (simulator included)"
+            f"service CPU {100 * (c1 - c0) / (t1 - t0):.0f} % of a core (its guardian and the simulator included)"
         )
 
 

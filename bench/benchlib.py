@@ -48,6 +48,26 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def tree_cpu_seconds(pid: int) -> float:
+    """``cpu_seconds`` of a process and its living descendants (a guardian and the service it forked)."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            parent = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue  # a process that ended while the list was read
+        children.setdefault(parent, []).append(int(stat.parent.name))
+    total, todo = 0.0, [pid]
+    while todo:
+        here = todo.pop()
+        try:
+            total += cpu_seconds(here)
+        except OSError:
+            continue
+        todo += children.get(here, [])
+    return total
+
+
 def percentile(values: list[float], q: float) -> float:
     """The value below which a fraction ``q`` of ``values`` lie (nearest rank, no interpolation)."""
     ordered = sorted(values)
