@@ -16,7 +16,7 @@ import can
 from can.exceptions import error_check
 from can.interfaces.slcan import slcanBus
 
-_TERMINATORS = (slcanBus._OK[0], slcanBus._ERROR[0])
+_OK, _ERROR = slcanBus._OK[0], slcanBus._ERROR[0]
 
 
 class SlcanBus(slcanBus):
@@ -39,13 +39,17 @@ class SlcanBus(slcanBus):
                 expired = end is not None and time.monotonic() >= end
 
     def _line(self) -> str | None:
-        """The first whole reply or frame in the buffer (with its terminator), taken out of it."""
-        ends = [i for i in (self._buffer.find(t) for t in _TERMINATORS) if i >= 0]
-        if not ends:
+        """The first whole reply or frame in the buffer (with its terminator), taken out of it.
+        The error reply is looked for only before the first CR: a backlog's buffer holds hundreds
+        of lines, and a search of all of it for each line took most of the split."""
+        buf = self._buffer
+        ok = buf.find(_OK)
+        error = buf.find(_ERROR, 0, ok if ok >= 0 else len(buf))
+        end = error if error >= 0 else ok
+        if end < 0:
             return None
-        end = min(ends) + 1
-        line = self._buffer[:end].decode()
-        del self._buffer[:end]
+        line = buf[: end + 1].decode()
+        del buf[: end + 1]
         return line
 
 
