@@ -12,21 +12,9 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Sequence
-from types import FrameType, TracebackType
+from collections.abc import Sequence
+from types import TracebackType
 from typing import Self
-
-
-def setter(event: threading.Event) -> Callable[[int, FrameType | None], None]:
-    """A signal handler that sets ``event``, from a short thread of its own: a handler runs in the
-    main thread between two bytecodes, maybe while that thread holds the event's lock inside
-    ``event.wait``, and ``event.set()`` there would wait for that lock forever (a process then
-    ignored SIGTERM; sending signals to a loop of short waits deadlocked it within 5,000)."""
-
-    def handler(signum: int, frame: FrameType | None) -> None:
-        threading.Thread(target=event.set, name="graspq-signal", daemon=True).start()
-
-    return handler
 
 
 def serve_until_signalled(paths: Sequence[str], poll: float = 0.5) -> None:
@@ -34,7 +22,7 @@ def serve_until_signalled(paths: Sequence[str], poll: float = 0.5) -> None:
     a parent process reads them), then wait for SIGTERM or SIGINT."""
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, setter(stop))
+        signal.signal(sig, lambda signum, frame: stop.set())
     for path in paths:
         sys.stdout.write(path + "\n")
     sys.stdout.flush()

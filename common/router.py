@@ -22,7 +22,6 @@ import zenoh
 
 from common import security
 from common.keys import check_rig
-from common.lifecycle import setter
 from common.session import ZenohOptions, add_zenoh_args, flatten, make_config, zenoh_options
 
 log = logging.getLogger("graspq.router")
@@ -145,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, setter(stop))
+        signal.signal(sig, lambda *_: stop.set())
     try:
         return run_router(args.options, stop, settings=settings)
     except Exception as exc:  # a bad endpoint or a taken port: one sentence, non-zero

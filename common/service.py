@@ -19,7 +19,7 @@ from typing import Any, TypeVar
 import zenoh
 
 from common.keys import Keys
-from common.lifecycle import Closeable, Drops, setter
+from common.lifecycle import Closeable, Drops
 from common.messages import ENCODING, VERSION, Message, pack
 from common.session import ZenohOptions, add_zenoh_args, has_udp_link, open_session, zenoh_options
 from common.settings import rig_name
@@ -134,11 +134,9 @@ class Service(Closeable):
         if threading.current_thread() is not threading.main_thread():
             return
 
-        stop = setter(self.stop)
-
         def handler(signum: int, frame: FrameType | None) -> None:
             self.log.info("%s: %s, stopping", self.name, signal.Signals(signum).name)
-            stop(signum, frame)
+            self.stop.set()
 
         for sig in (signal.SIGINT, signal.SIGTERM):
             self._old_handlers[sig] = signal.signal(sig, handler)

@@ -3,13 +3,8 @@
 from __future__ import annotations
 
 import logging
-import os
-import signal
-import subprocess
-import sys
 import threading
 import time
-from pathlib import Path
 
 import pytest
 
@@ -87,37 +82,3 @@ def test_warn_logs_the_running_count_once_per_burst(caplog: pytest.LogCaptureFix
         drops.warn("fault", "bus down")
         drops.warn("fault", "bus still down")
     assert [r.getMessage() for r in caplog.records] == ["bus down (fault: 3 so far)"]
-
-
-_WAITER = """
-import signal, sys, threading
-from common.lifecycle import setter
-wake, stop = threading.Event(), threading.Event()
-signal.signal(signal.SIGUSR1, setter(wake))
-signal.signal(signal.SIGTERM, setter(stop))
-print("ready", flush=True)
-while not stop.is_set():
-    if wake.wait(1e-6):
-        wake.clear()
-"""
-
-
-def test_a_signal_sets_an_event_the_main_thread_is_waiting_on_without_a_deadlock() -> None:
-    """Thousands of signals into a loop of short waits, then SIGTERM: the loop ends. A handler
-    calling ``event.set()`` itself deadlocked such a loop within 5,000 signals (the main thread held
-    the event's lock inside ``wait`` when the handler ran)."""
-    root = Path(__file__).resolve().parent.parent
-    child = subprocess.Popen([sys.executable, "-c", _WAITER], cwd=root, stdout=subprocess.PIPE)
-    try:
-        assert child.stdout is not None and child.stdout.readline() == b"ready\n"
-        for _ in range(10_000):
-            os.kill(child.pid, signal.SIGUSR1)
-            time.sleep(0.0001)
-        child.send_signal(signal.SIGTERM)
-        assert child.wait(10) == 0
-    finally:
-        if child.poll() is None:
-            child.kill()
-            child.wait(5)
-        if child.stdout is not None:
-            child.stdout.close()

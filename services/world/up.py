@@ -20,6 +20,7 @@ import threading
 import time
 from datetime import datetime
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
 from rich.console import Console, Group
@@ -28,7 +29,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from common.client import Client
 from common.keys import check_rig
-from common.lifecycle import Deadline, setter
+from common.lifecycle import Deadline
 from common.watch import Snapshot, render
 from services.ros2.format import ros_token
 from services.world.health import Monitor, ServiceDied
@@ -219,8 +220,11 @@ def main(argv: list[str] | None = None) -> int:
     recording = out / "run.mcap" if args.record else None
     stop = threading.Event()
 
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, setter(stop))
+        signal.signal(sig, on_signal)
 
     console.print(
         f"[bold]graspq up[/]: scenario {scenario.name!r}, {len(args.selected)} grasps; logs in {out / 'logs'}"
