@@ -6,28 +6,34 @@ All times are ``time.monotonic()`` seconds, so a wall-clock step never shortens 
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import signal
 import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Sequence
-from types import TracebackType
-from typing import Self
+from collections.abc import Callable, Sequence
+from types import FrameType, TracebackType
+from typing import Any, Self
+
+log = logging.getLogger(__name__)
+
+#: the signals that stop a process
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 def serve_until_signalled(paths: Sequence[str], poll: float = 0.5) -> None:
     """A simulator run from the command line: print where it serves (one path or URL a line, so
     a parent process reads them), then wait for SIGTERM or SIGINT."""
     stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda signum, frame: stop.set())
-    for path in paths:
-        sys.stdout.write(path + "\n")
-    sys.stdout.flush()
-    while not stop.wait(poll):
-        pass
+    with Signals(STOP_SIGNALS, lambda signum: stop.set()):
+        for path in paths:
+            sys.stdout.write(path + "\n")
+        sys.stdout.flush()
+        while not stop.wait(poll):
+            pass
 
 
 class Backoff:
@@ -94,6 +100,66 @@ class Closeable:
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.close()
+
+
+class Signals(Closeable):
+    """``on_signal(signum)`` called for each of ``signals``, from a thread of its own.
+
+    The handler itself only writes the signal's number to a pipe. A Python handler runs in the main
+    thread between two bytecodes, maybe while that thread holds a lock: the lock of an event it is
+    waiting on, of a counter or of a log handler. A handler taking that lock waits for it forever,
+    and the process ignores SIGTERM (docs/services.md). The thread takes locks like any other.
+
+    Made in the main thread (Python's rule for handlers); ``close()`` puts back the handlers it
+    found. Signals that come faster than the thread reads them may be counted once."""
+
+    def __init__(
+        self, signals: Sequence[int], on_signal: Callable[[int], object], name: str = "graspq-signals"
+    ) -> None:
+        self._on_signal = on_signal
+        self._read, self._write = os.pipe()
+        os.set_blocking(self._write, False)  # a full pipe drops the byte: the handler never blocks
+        self._old: dict[int, Any] = {}
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+        try:
+            for sig in signals:
+                self._old[sig] = signal.signal(sig, self._handler)
+        except BaseException:
+            self.close()
+            raise
+
+    def _handler(self, signum: int, frame: FrameType | None) -> None:
+        # full (a storm: one byte is enough) or closed (a late signal after close)
+        with contextlib.suppress(OSError):
+            os.write(self._write, bytes((signum,)))
+
+    def _run(self) -> None:
+        while True:
+            try:
+                data = os.read(self._read, 64)
+            except OSError:
+                data = b""
+            if not data:  # close(): the write end is gone
+                os.close(self._read)
+                return
+            for signum in data:
+                try:
+                    self._on_signal(signum)
+                except Exception:  # one bad callback must not end the signal handling
+                    log.exception("handling %s", signal.Signals(signum).name)
+
+    def close(self) -> None:
+        """Put back the old handlers and end the thread (after it handled what it was sent)."""
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old.clear()
+        if self._write >= 0:
+            # after the handlers are back: a late handler writes to no reused descriptor
+            os.close(self._write)
+            self._write = -1
+        if self._thread is not threading.current_thread():
+            self._thread.join(1.0)
 
 
 class Drops:

@@ -12,7 +12,6 @@ import argparse
 import json
 import logging
 import os
-import signal
 import sys
 import threading
 from pathlib import Path
@@ -22,6 +21,7 @@ import zenoh
 
 from common import security
 from common.keys import check_rig
+from common.lifecycle import STOP_SIGNALS, Signals
 from common.session import ZenohOptions, add_zenoh_args, flatten, make_config, zenoh_options
 
 log = logging.getLogger("graspq.router")
@@ -143,10 +143,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"graspq router: error: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
     try:
-        return run_router(args.options, stop, settings=settings)
+        with Signals(STOP_SIGNALS, lambda signum: stop.set()):
+            return run_router(args.options, stop, settings=settings)
     except Exception as exc:  # a bad endpoint or a taken port: one sentence, non-zero
         print(f"graspq router: {exc}", file=sys.stderr)
         return 1

@@ -13,13 +13,12 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from types import FrameType
 from typing import Any, TypeVar
 
 import zenoh
 
 from common.keys import Keys
-from common.lifecycle import Closeable, Drops
+from common.lifecycle import STOP_SIGNALS, Closeable, Drops, Signals
 from common.messages import ENCODING, VERSION, Message, pack
 from common.session import ZenohOptions, add_zenoh_args, has_udp_link, open_session, zenoh_options
 from common.settings import rig_name
@@ -98,7 +97,7 @@ class Service(Closeable):
         self._lock = threading.Lock()
         self._declared: list[Any] = []
         self._session: zenoh.Session | None = None
-        self._old_handlers: dict[int, Any] = {}
+        self._signals: Signals | None = None
 
     # lifecycle -------------------------------------------------------------------------
     def __enter__(self) -> Service:
@@ -134,17 +133,16 @@ class Service(Closeable):
         if threading.current_thread() is not threading.main_thread():
             return
 
-        def handler(signum: int, frame: FrameType | None) -> None:
+        def stopping(signum: int) -> None:
             self.log.info("%s: %s, stopping", self.name, signal.Signals(signum).name)
             self.stop.set()
 
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            self._old_handlers[sig] = signal.signal(sig, handler)
+        self._signals = Signals(STOP_SIGNALS, stopping)
 
     def _restore_signal_handlers(self) -> None:
-        for sig, old in self._old_handlers.items():
-            signal.signal(sig, old)
-        self._old_handlers.clear()
+        signals, self._signals = self._signals, None
+        if signals is not None:
+            signals.close()
 
     # zenoh ----------------------------------------------------------------------------
     @property

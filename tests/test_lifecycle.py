@@ -1,14 +1,22 @@
-"""The shared device skeleton (common/lifecycle.py): backoff, deadlines, closing, counted drops."""
+"""The shared device skeleton (common/lifecycle.py): backoff, deadlines, closing, counted drops,
+signals handled in a thread."""
 
 from __future__ import annotations
 
 import logging
+import os
+import signal
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
-from common.lifecycle import Backoff, Closeable, Deadline, Drops
+from common.lifecycle import Backoff, Closeable, Deadline, Drops, Signals
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_backoff_doubles_to_its_cap_and_resets() -> None:
@@ -82,3 +90,65 @@ def test_warn_logs_the_running_count_once_per_burst(caplog: pytest.LogCaptureFix
         drops.warn("fault", "bus down")
         drops.warn("fault", "bus still down")
     assert [r.getMessage() for r in caplog.records] == ["bus down (fault: 3 so far)"]
+
+
+# The moment a stop signal deadlocked a process: the main thread holds the lock of the event the
+# handler sets, as it does for a moment inside ``event.wait``. ``raise_signal`` runs the handler
+# right there, inside the ``with``; a child process, because a deadlock would hang this one.
+_HOLDING = """
+import signal, sys, threading
+from common.lifecycle import Signals
+stop = threading.Event()
+if sys.argv[1] == "thread":
+    Signals((signal.SIGTERM,), lambda signum: stop.set())
+else:
+    signal.signal(signal.SIGTERM, lambda signum, frame: stop.set())
+with stop._cond:
+    signal.raise_signal(signal.SIGTERM)
+print(stop.wait(5), flush=True)
+"""
+
+
+def _holding(how: str, timeout: float) -> tuple[int | None, str]:
+    child = subprocess.Popen([sys.executable, "-c", _HOLDING, how], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        out, _ = child.communicate(timeout=timeout)
+        return child.returncode, out.strip()
+    except subprocess.TimeoutExpired:
+        child.kill()
+        child.communicate(timeout=5)
+        return None, ""
+
+
+def test_a_stop_signal_while_the_main_thread_holds_the_events_lock_stops_the_process() -> None:
+    assert _holding("thread", timeout=20) == (0, "True")
+
+
+def test_a_handler_setting_the_event_itself_deadlocks_at_that_moment() -> None:
+    """The control for the test above: the moment it makes is the one that hangs a plain handler."""
+    assert _holding("plain", timeout=2) == (None, "")
+
+
+def test_signals_calls_back_in_its_thread_survives_a_bad_callback_and_puts_back_the_handlers(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    seen: list[tuple[int, str]] = []
+    done = threading.Event()
+
+    def on_signal(signum: int) -> None:
+        seen.append((signum, threading.current_thread().name))
+        if len(seen) == 1:
+            raise RuntimeError("a bad callback")
+        done.set()
+
+    before = signal.getsignal(signal.SIGUSR2)
+    with caplog.at_level(logging.ERROR, logger="common.lifecycle"), Signals((signal.SIGUSR2,), on_signal, name="t-sig"):
+        os.kill(os.getpid(), signal.SIGUSR2)
+        deadline = Deadline(5.0)
+        while not seen and not deadline.expired():
+            time.sleep(0.01)
+        os.kill(os.getpid(), signal.SIGUSR2)
+        assert done.wait(5.0)
+    assert seen == [(signal.SIGUSR2, "t-sig")] * 2
+    assert "handling SIGUSR2" in caplog.text and "a bad callback" in caplog.text
+    assert signal.getsignal(signal.SIGUSR2) is before

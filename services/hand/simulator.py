@@ -22,7 +22,7 @@ import can
 import numpy as np
 
 from common.kinematics import LOWER, SAFETY_MARGIN, UPPER
-from common.lifecycle import Closeable, serve_until_signalled
+from common.lifecycle import Closeable, Signals, serve_until_signalled
 
 from . import protocol as p
 
@@ -434,10 +434,10 @@ class SlcanSimulator(Closeable):
 
 def _serve_slcan(args: argparse.Namespace) -> int:
     with SlcanSimulator(device_id=args.device_id, left=args.left, serial=args.serial) as hand:
-        # SIGUSR1: one garbled slcan line, for fault tests on a separate process
-        signal.signal(signal.SIGUSR1, lambda signum, frame: hand.garble())
         hand.sim.drop_rate = args.drop_rate
-        serve_until_signalled([hand.path])
+        # SIGUSR1: one garbled slcan line, for fault tests on a separate process
+        with Signals((signal.SIGUSR1,), lambda signum: hand.garble(), name="hand-faults"):
+            serve_until_signalled([hand.path])
     return 0
 
 

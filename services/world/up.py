@@ -20,7 +20,6 @@ import threading
 import time
 from datetime import datetime
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 from rich.console import Console, Group
@@ -29,7 +28,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from common.client import Client
 from common.keys import check_rig
-from common.lifecycle import Deadline
+from common.lifecycle import STOP_SIGNALS, Deadline, Signals
 from common.watch import Snapshot, render
 from services.ros2.format import ros_token
 from services.world.health import Monitor, ServiceDied
@@ -219,12 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out).resolve() if args.out else ROOT / "runs" / datetime.now().strftime("%Y%m%d-%H%M%S")
     recording = out / "run.mcap" if args.record else None
     stop = threading.Event()
-
-    def on_signal(signum: int, frame: FrameType | None) -> None:
-        stop.set()
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, on_signal)
+    Signals(STOP_SIGNALS, lambda signum: stop.set())  # for the process's life: a late Ctrl-C stops too
 
     console.print(
         f"[bold]graspq up[/]: scenario {scenario.name!r}, {len(args.selected)} grasps; logs in {out / 'logs'}"

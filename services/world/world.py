@@ -16,7 +16,6 @@ import time
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 import numpy as np
@@ -24,6 +23,7 @@ import zenoh
 from scipy.spatial.transform import Rotation
 
 from common.geometry import transform_of
+from common.lifecycle import Signals
 from common.messages import FINGERS, MessageError, decode_payload
 from common.service import Service, ServiceConfig
 from services.hand.simulator import SlcanSimulator
@@ -202,7 +202,7 @@ def main(config: WorldConfig) -> int:
                 world.place(name, pose)
                 svc.log.info("scene: %s", name or "empty")
 
-            def on_fault(signum: int, frame: FrameType | None) -> None:
+            def on_fault(signum: int) -> None:
                 svc.counters.inc("injected")
                 if signum == signal.SIGUSR1:
                     svc.log.warning("fault injected: one garbled slcan line to the hand service")
@@ -211,27 +211,26 @@ def main(config: WorldConfig) -> int:
                     svc.log.warning("fault injected: the hand silent for %.1f s", SILENCE_S)
                     world.silence()
 
-            for sig in (signal.SIGUSR1, signal.SIGUSR2):
-                signal.signal(sig, on_fault)
-            svc.subscribe(svc.keys.of("sim", "scene"), on_scene, name="scene", max_bytes=4096)
-            truth_pub = svc.publisher(svc.keys.of("sim", "truth"))
-            svc.set_state("running")
-            seq = 0
-            pace = Pace()
-            logged_behind = False
-            while not svc.wait(1.0 / TRUTH_RATE):
-                seq += 1
-                truth = world.truth()
-                rate = pace.update(time.monotonic(), truth["clock"])
-                behind = rate < PACE_MIN
-                if behind and not logged_behind:
-                    svc.log.warning("behind: simulated time runs at %.2f of the wall clock's (host too busy)", rate)
-                    logged_behind = True
-                elif logged_behind and rate >= 2 * PACE_MIN:  # logged again only once well clear
-                    svc.log.info("keeping up again: simulated time runs at %.2f of the wall clock's", rate)
-                    logged_behind = False
-                message = {"v": 1, "stamp": time.time(), "seq": seq, **truth, "pace": rate, "behind": behind}
-                svc.publish(truth_pub, message)
+            with Signals((signal.SIGUSR1, signal.SIGUSR2), on_fault, name="world-faults"):
+                svc.subscribe(svc.keys.of("sim", "scene"), on_scene, name="scene", max_bytes=4096)
+                truth_pub = svc.publisher(svc.keys.of("sim", "truth"))
+                svc.set_state("running")
+                seq = 0
+                pace = Pace()
+                logged_behind = False
+                while not svc.wait(1.0 / TRUTH_RATE):
+                    seq += 1
+                    truth = world.truth()
+                    rate = pace.update(time.monotonic(), truth["clock"])
+                    behind = rate < PACE_MIN
+                    if behind and not logged_behind:
+                        svc.log.warning("behind: simulated time runs at %.2f of the wall clock's (host too busy)", rate)
+                        logged_behind = True
+                    elif logged_behind and rate >= 2 * PACE_MIN:  # logged again only once well clear
+                        svc.log.info("keeping up again: simulated time runs at %.2f of the wall clock's", rate)
+                        logged_behind = False
+                    message = {"v": 1, "stamp": time.time(), "seq": seq, **truth, "pace": rate, "behind": behind}
+                    svc.publish(truth_pub, message)
     finally:
         world.close()
     return 0
