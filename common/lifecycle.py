@@ -108,7 +108,7 @@ class Signals(Closeable):
     The handler itself only writes the signal's number to a pipe. A Python handler runs in the main
     thread between two bytecodes, maybe while that thread holds a lock: the lock of an event it is
     waiting on, of a counter or of a log handler. A handler taking that lock waits for it forever,
-    and the process ignores SIGTERM (docs/services.md). The thread takes locks like any other.
+    and the process ignores SIGTERM (docs/architecture.md, Signals). The thread takes locks like any other.
 
     Made in the main thread (Python's rule for handlers); ``close()`` puts back the handlers it
     found. Signals that come faster than the thread reads them may be counted once."""
