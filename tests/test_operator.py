@@ -12,7 +12,7 @@ import pytest
 import zenoh
 
 from common.keys import Keys
-from common.messages import pack
+from common.messages import Metrics, pack
 from common.service import Service, ServiceConfig
 from common.session import ZenohOptions
 from services.world import operator as op
@@ -105,14 +105,48 @@ def test_without_a_world_clock_the_wall_clock_counts(world: tuple[zenoh.Session,
     assert aborted == [0.2]
 
 
-def record_of(metric_times: list[float], truth: list[dict[str, Any]] | None = None) -> GraspRecord:
-    """A hold window from 0 to 1 s with metrics at ``metric_times`` and the grasp's fingers held."""
+def test_a_window_keeps_the_metrics_stamped_inside_it_late_ones_too(world: tuple[zenoh.Session, Operator]) -> None:
+    """Counted by stamp, as graspq report counts the recording: a set stamped before the window
+    is not the hold's though it arrives inside it; one stamped inside that arrives just after the
+    close is, and one that arrives later than ``LATE_SETS_S`` is not."""
+    session, operator = world
+    pub = session.declare_publisher(Keys(RIG).metrics)
+    seq = iter(range(1, 100))
+
+    def put(stamp: float) -> None:
+        message = Metrics(stamp, next(seq), {"unit": {"q_lrw": stamp, "q_lrw_sum": 0.0, "force_closure": True}})
+        pub.put(message.encode())
+
+    def arrived(n: int) -> None:
+        wait_for(lambda: (operator.collector.latest or {}).get("seq") == n, timeout=10)
+
+    record = GraspRecord(load_scenario(ROOT / "config/scenarios/paper.yaml").grasps[0], 0.4)
+    before = time.time()
+    operator.collector.open(record)
+    assert record.opened_at is not None and before <= record.opened_at <= time.time()
+    put(record.opened_at - 0.05)  # measured before the hold, delivered inside it
+    put(time.time())
+    arrived(2)
+    operator.collector.open(None)
+    assert record.closed_at is not None
+    put(record.closed_at - 0.01)  # measured inside, delivered after the close
+    put(record.closed_at + 0.01)  # measured after the close
+    arrived(4)
+    assert record.closed is not None
+    time.sleep(max(0.0, record.closed + op.LATE_SETS_S + 0.1 - time.monotonic()))
+    put(record.closed_at - 0.02)  # inside, but delivered after the grace
+    arrived(5)
+    assert [m["seq"] for m in record.metrics] == [2, 3]
+    pub.undeclare()
+
+
+def record_of(stamps: list[float], truth: list[dict[str, Any]] | None = None) -> GraspRecord:
+    """A hold window from 0 to 1 s with metrics stamped ``stamps`` and the grasp's fingers held."""
     scenario = load_scenario(ROOT / "config/scenarios/paper.yaml")
     grasp = scenario.grasps[0]
     held = {"in_contact": dict.fromkeys(grasp.fingers, True), "pace": 1.0, "behind": False}
-    record = GraspRecord(grasp, 0.4, complete=True, opened=0.0, closed=1.0)
-    record.metrics = [{} for _ in metric_times]
-    record.metric_times = list(metric_times)
+    record = GraspRecord(grasp, 0.4, complete=True, opened=0.0, closed=1.0, opened_at=0.0, closed_at=1.0)
+    record.metrics = [{"stamp": t} for t in stamps]
     record.truth = truth if truth is not None else [held] * 100
     record.truth_times = [i / 100 for i in range(len(record.truth))]
     return record
@@ -133,7 +167,7 @@ def test_a_full_window_is_valid_and_each_gap_shortfall_or_lag_is_not() -> None:
     loose = [{**t, "in_contact": {}} for t in record_of(steady).truth]
     assert [p.kind for p in judge(record_of(steady, loose), 100.0)] == ["held"]
     refused = record_of(steady)
-    refused.metrics = [{"fingers": {"index": "contact", "middle": "outside_valid_region"}} for _ in steady]
+    refused.metrics = [{"stamp": t, "fingers": {"index": "contact", "middle": "outside_valid_region"}} for t in steady]
     problems = judge(refused, 100.0)
     assert [(p.kind, p.service) for p in problems] == [("sensor", "tactile")]
     assert problems[0].text == "the middle sensor was outside valid region in 100 of 100 sets"

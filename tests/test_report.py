@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
@@ -26,7 +27,7 @@ from services.recorder.reading import Decimator, Keeper, read
 from services.recorder.record import McapSink, RecordConfig
 from services.recorder.report import main, report, shades_of
 from services.recorder.rescore import main as rescore_main
-from services.recorder.segments import row_of, segments
+from services.recorder.segments import problems_of, row_of, segments
 from tests.helpers import Proc
 
 pytestmark = [pytest.mark.core, pytest.mark.timeout(180)]
@@ -350,6 +351,28 @@ def test_an_invalid_segment_has_empty_values_and_a_reason(tmp_path: Path, capsys
     row_ii = next(line for line in table if line.startswith("| II |")).split(" | ")
     assert row_ii[5:9] == ["", "", "", ""]  # the four values: empty, never 0
     assert "2 of 3 segments invalid" in printed
+
+
+def test_bursts_never_raise_the_expected_rate_above_the_attached_max_rate(marked: Path) -> None:
+    """A busy host delivers sets in bursts: their median step is the burst's, and the recorded
+    rate alone would expect ten times the sets a hold has. The attached config's max_rate caps it,
+    as graspq up expects its rig's max_rate."""
+    rec = read(marked)
+    assert rec.max_rate == yaml.safe_load((ROOT / "config/quality.yaml").read_text())["max_rate"]
+    stamps = rec.sets["stamp"]
+    order = np.argsort(stamps)
+    bursty = stamps.copy()
+    for k in range(0, len(order) - 2, 3):  # three sets 1 ms apart, at the first one's time
+        bursty[order[k + 1]] = stamps[order[k]] + 0.001
+        bursty[order[k + 2]] = stamps[order[k]] + 0.002
+    uncapped = dataclasses.replace(rec, sets={**rec.sets, "stamp": bursty}, max_rate=None)
+    assert uncapped.expected_rate is not None and rec.rate is not None
+    assert uncapped.expected_rate > 10 * rec.rate
+    capped = dataclasses.replace(uncapped, max_rate=rec.rate)
+    assert capped.expected_rate == rec.rate
+    for seg in segments(uncapped):
+        assert any("expected at" in p for p in problems_of(seg, uncapped)), seg.label
+    assert [problems_of(seg, capped) for seg in segments(capped)] == [[], []]
 
 
 def test_a_finger_whose_sensor_is_refused_makes_its_segment_invalid(tmp_path: Path) -> None:

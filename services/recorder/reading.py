@@ -348,6 +348,7 @@ class Recording:
     runs: list[Run]
     reference: Array
     broken: dict[str, int]
+    max_rate: float | None = None  # the quality config's max_rate, when the recording attaches it
 
     @functools.cached_property
     def rate(self) -> float | None:
@@ -356,6 +357,15 @@ class Recording:
         steps = np.diff(stamps)
         steps = steps[steps > 0]
         return float(1.0 / np.median(steps)) if steps.size else None
+
+    @functools.cached_property
+    def expected_rate(self) -> float | None:
+        """Sets per second a hold should have: the recorded rate, never above the attached config's
+        ``max_rate`` (a busy host's bursts shorten the median step; ``graspq up`` expects that cap)."""
+        rate = self.rate
+        if rate is None or self.max_rate is None:
+            return rate
+        return min(rate, self.max_rate)
 
     @functools.cached_property
     def t0(self) -> float:
@@ -423,6 +433,7 @@ def read(path: str | Path, rig: str | None = None, progress: bool = False) -> Re
     chosen = choose_rig(collectors, seen, wanted, source, reading)
     collector = collectors[chosen]
     collector.finish(reading.complete)
+    config = attached_config(source)
     return Recording(
         path=source,
         rig=chosen,
@@ -436,8 +447,9 @@ def read(path: str | Path, rig: str | None = None, progress: bool = False) -> Re
         events=collector.events,
         holds=collector.holds,
         runs=collector.runs,
-        reference=reference_of(source),
+        reference=reference_of(config),
         broken=dict(collector.broken),
+        max_rate=max_rate_of(config),
     )
 
 
@@ -460,13 +472,29 @@ def choose_rig(
     return chosen
 
 
-def reference_of(source: Path) -> Array:
-    """The torque reference of the quality config attached to the recording (the origin of the
-    object frame without one): the GWS is drawn about the point the service took torques about."""
+def attached_config(source: Path) -> dict[str, Any]:
+    """The quality config attached to the recording ({} without one, or one that is not a map)."""
     text = attachments_at_start(str(source)).get(CONFIG_ATTACHMENT)
     try:
         data = yaml.safe_load(text) if text else None
-        ref = np.array(data.get("reference", [0.0, 0.0, 0.0]) if isinstance(data, dict) else [0, 0, 0], dtype=float)
-    except (yaml.YAMLError, ValueError, TypeError):
+    except yaml.YAMLError:
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def reference_of(config: dict[str, Any]) -> Array:
+    """The torque reference of the attached quality config (the origin of the object frame without
+    one): the GWS is drawn about the point the service took torques about."""
+    try:
+        ref = np.array(config.get("reference", [0.0, 0.0, 0.0]), dtype=float)
+    except (ValueError, TypeError):
         return np.zeros(3)
     return ref if ref.shape == (3,) and np.isfinite(ref).all() else np.zeros(3)
+
+
+def max_rate_of(config: dict[str, Any]) -> float | None:
+    """The attached config's ``max_rate`` (None when absent or not a positive number)."""
+    rate = config.get("max_rate")
+    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not math.isfinite(rate) or rate <= 0:
+        return None
+    return float(rate)

@@ -81,13 +81,13 @@ def problems_of(seg: Segment, rec: Recording) -> list[str]:
     n = len(seg.members)
     if n == 0:
         return [*problems, "no metrics in the segment"]
-    rate = rec.rate
+    rate = rec.expected_rate
     if rate is None:
         problems.append("the recorded metrics rate is unknown (a single set in the recording)")
     else:
         expected = rate * (seg.end - seg.start)
         if n < MIN_METRICS * expected:
-            problems.append(f"{n} sets of the {expected:.0f} expected at the recorded {rate:.1f} Hz")
+            problems.append(f"{n} sets of the {expected:.0f} expected at {rate:.1f} Hz")
     gap = largest_gap(rec.sets["stamp"][seg.members].tolist(), seg.start, seg.end)
     if gap > STALE_GAP:
         problems.append(f"no metrics for {gap:.1f} s")
@@ -174,7 +174,7 @@ def row_of(seg: Segment, rec: Recording) -> dict[str, Any]:
     """The segment's line of Table I; an invalid segment's values are None, never zeros."""
     problems = problems_of(seg, rec)
     valid = not problems
-    sets, idx, t0, rate = rec.sets, seg.members, rec.t0, rec.rate
+    sets, idx, t0, rate = rec.sets, seg.members, rec.t0, rec.expected_rate
     row: dict[str, Any] = {
         "grasp": seg.label,
         "trial": seg.trial,

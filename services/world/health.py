@@ -247,12 +247,13 @@ def judge(record: GraspRecord, expected_rate: float) -> list[Problem]:
     problems = list(record.problems)
     if not record.complete:
         add(problems, Problem("cut", None, "the hold window was cut short"))
-    opened, closed = record.opened, record.closed
+    # the metrics counted by their stamps in the marked window, as graspq report counts them
+    opened, closed = record.opened_at, record.closed_at
     duration = closed - opened if opened is not None and closed is not None else 0.0
     expected = expected_rate * duration
     if len(record.metrics) < MIN_METRICS * expected:
         add(problems, Problem("few", "quality", f"{len(record.metrics)} metrics of the {expected:.0f} expected"))
-    gap = largest_gap(record.metric_times, record.opened, record.closed)
+    gap = largest_gap([float(m["stamp"]) for m in record.metrics], opened, closed)
     if gap > STALE_GAP:
         # every stream the quality service named while the window was open, most often first
         named = {s: sum(s in d for d in record.stale_details) for s in STREAM_SOURCE}

@@ -26,6 +26,9 @@ log = logging.getLogger("graspq.operator")
 #: STALL_FACTOR * t + STALL_SLACK s of wall time (the simulator stalled or the host is swamped)
 STALL_FACTOR = 10.0
 STALL_SLACK = 5.0
+#: s after a hold window closed in which a set stamped inside it still joins it (a busy host
+#: delivers the window's last sets late; the recording has them, so the report counts them)
+LATE_SETS_S = 1.0
 CASES = ("unit", "measured")
 VALUES = ("q_lrw", "q_lrw_sum")
 
@@ -42,7 +45,10 @@ class GraspRecord:
     run: bool = True  # False: the experiment stopped before this grasp
     opened: float | None = None  # monotonic s: the hold window's start and end
     closed: float | None = None
-    metric_times: list[float] = field(default_factory=list)  # monotonic s of each arrival
+    # wall-clock s of the same ends: the hold marks' stamps; the metrics kept are those whose
+    # stamp (their force sample's capture) lies between them, as graspq report counts them
+    opened_at: float | None = None
+    closed_at: float | None = None
     truth_times: list[float] = field(default_factory=list)
     problems: list[Problem] = field(default_factory=list)  # seen by the Monitor
     stale_details: list[str] = field(default_factory=list)  # the quality service's, in the window
@@ -54,6 +60,7 @@ class Collector:
     def __init__(self, session: zenoh.Session, keys: Keys) -> None:
         self._lock = threading.Lock()
         self._record: GraspRecord | None = None
+        self._closed: GraspRecord | None = None  # the last window closed, for its late sets
         self.latest: dict[str, Any] | None = None
         self.clock: float | None = None  # the world's clock, s, from the newest truth sample
         self.subs = [
@@ -66,11 +73,19 @@ class Collector:
             metrics = Metrics.decode(sample.payload.to_bytes()).to_map()
         except MessageError:
             return
+        stamp = float(metrics["stamp"])
         with self._lock:
             self.latest = metrics
-            if self._record is not None:
-                self._record.metrics.append(metrics)
-                self._record.metric_times.append(time.monotonic())
+            for record in (self._record, self._late()):
+                if record is not None and _inside(stamp, record.opened_at, record.closed_at):
+                    record.metrics.append(metrics)
+
+    def _late(self) -> GraspRecord | None:
+        """The window closed less than ``LATE_SETS_S`` ago, if any."""
+        last = self._closed
+        if last is None or last.closed is None or time.monotonic() - last.closed > LATE_SETS_S:
+            return None
+        return last
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
         try:
@@ -89,15 +104,21 @@ class Collector:
         """Collect into ``record`` from now on (None: stop); the window's ends are its times."""
         with self._lock:
             if self._record is not None and self._record.closed is None:
-                self._record.closed = time.monotonic()
+                self._record.closed, self._record.closed_at = time.monotonic(), time.time()
+                self._closed = self._record
             self._record = record
             if record is not None:
-                record.opened = time.monotonic()
+                record.opened, record.opened_at = time.monotonic(), time.time()
 
     def close(self) -> None:
         self.open(None)
         for sub in self.subs:
             sub.undeclare()
+
+
+def _inside(stamp: float, opened: float | None, closed: float | None) -> bool:
+    """Inside a window that opened at ``opened`` (None: not yet) and closed at ``closed`` (None: open)."""
+    return opened is not None and opened <= stamp and (closed is None or stamp <= closed)
 
 
 class Operator:
@@ -225,16 +246,15 @@ class Operator:
                 notify(i, grasp, "holding")
                 trial = self._trials.get(grasp.name, 0)
                 self._trials[grasp.name] = trial + 1
-                # stamped when the window opens: on a busy host the put can take a while, and the
-                # marked hold must be the window the run judged (graspq report reads it)
-                opened = time.time()
+                # the marks carry the window's own ends: on a busy host a put can take a while, and
+                # the marked hold must be the window the run judged (graspq report reads it)
                 self._window(record)
-                self.mark("hold_start", grasp, trial, opened)
+                self.mark("hold_start", grasp, trial, record.opened_at)
                 try:
                     aborted = self.wait_world(wait, self.hold)
                 finally:
                     self._window(None)
-                    self.mark("hold_end", grasp, trial)
+                    self.mark("hold_end", grasp, trial, record.closed_at)
                 if aborted:
                     return self.records
                 record.complete = True
