@@ -102,7 +102,11 @@ class Service(Closeable):
     # lifecycle -------------------------------------------------------------------------
     def __enter__(self) -> Service:
         self._install_signal_handlers()
-        self._session = open_session(self.config.zenoh, stop=self.stop, retry=True)
+        try:
+            self._session = open_session(self.config.zenoh, stop=self.stop, retry=True)
+        except BaseException:  # no ``with`` exit follows a failed enter: put the handlers back here
+            self._restore_signal_handlers()
+            raise
         session = self._session
         self._declared.append(session.liveliness().declare_token(self.keys.alive(self.name)))
         self._declared.append(session.declare_queryable(self.keys.status(self.name), self._answer_status))

@@ -152,3 +152,16 @@ def test_signals_calls_back_in_its_thread_survives_a_bad_callback_and_puts_back_
     assert seen == [(signal.SIGUSR2, "t-sig")] * 2
     assert "handling SIGUSR2" in caplog.text and "a bad callback" in caplog.text
     assert signal.getsignal(signal.SIGUSR2) is before
+
+
+def test_a_service_that_cannot_open_puts_back_the_signal_handlers(tmp_path: Path) -> None:
+    from common.service import Service, ServiceConfig
+    from common.session import ZenohOptions
+
+    before = signal.getsignal(signal.SIGTERM)
+    bad = tmp_path / "zenoh.json5"
+    bad.write_text("{ mode: ")
+    service = Service("t", ServiceConfig(zenoh=ZenohOptions(config_file=str(bad))))
+    with pytest.raises(Exception, match=r"zenoh\.json5"), service:
+        pass
+    assert signal.getsignal(signal.SIGTERM) is before
