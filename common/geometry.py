@@ -62,6 +62,14 @@ def invert(transform: np.ndarray) -> np.ndarray:
     return out
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of (..., 3) arrays, written out: ``np.cross`` normalises its axes on every
+    call, and the simulated world takes six of them a physics step (docs/performance.md)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), axis=-1)
+
+
 def transform_of(entry: Any, name: str) -> np.ndarray:
     """``{position: [x,y,z], orientation: [w,x,y,z]}`` -> 4x4."""
     if not isinstance(entry, dict):

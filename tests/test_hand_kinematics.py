@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+from common.geometry import cross
 from common.kinematics import (
     LOWER,
     UPPER,
@@ -147,3 +148,15 @@ def test_adapter_build_mounts_tilt_the_dome_45_degrees_and_load_from_config() ->
     assert mounts["thumb"].xyz[2] - mounts["index"].xyz[2] == pytest.approx(0.0313 - 0.0157, abs=1e-9)
     entry = {f: {"xyz": list(m.xyz), "rpy": list(m.rpy)} for f, m in mounts.items()}
     assert mounts_from_config(entry) == mounts  # the config form round-trips
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    a=arrays(np.float64, (4, 3), elements=st.floats(-10, 10)),
+    b=arrays(np.float64, (4, 3), elements=st.floats(-10, 10)),
+)
+def test_cross_is_numpys(a: np.ndarray, b: np.ndarray) -> None:
+    """The world's written-out cross product gives np.cross's values, for rows and single vectors."""
+    np.testing.assert_allclose(cross(a, b), np.cross(a, b), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(cross(a[0], b[1]), np.cross(a[0], b[1]), rtol=0, atol=1e-12)
+    assert cross(a[0], b[1]).shape == (3,)

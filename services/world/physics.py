@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.geometry import invert
+from common.geometry import cross, invert
 from common.kinematics import HandModel, SensorMount, mount_matrices
 from common.messages import FINGERS
 from services.world.scenario import SceneObject
@@ -130,7 +130,7 @@ class ContactWorld:
                 found.append(FingerContact(finger, surface, force, force_sensor, -normal))
                 point_palm = self._palm_obj[:3, :3] @ surface + self._palm_obj[:3, 3]
                 reaction = -force_palm  # the object pushes back on the finger
-                moment = np.cross(point_palm - centre_palm, reaction)
+                moment = cross(point_palm - centre_palm, reaction)
                 tau[4 * i : 4 * i + 4] = jac[:3].T @ reaction + jac[3:].T @ moment
             self._contacts = found
             return tau
@@ -138,5 +138,5 @@ class ContactWorld:
     def _jacobian(self, links: np.ndarray, finger: int, point: np.ndarray) -> np.ndarray:
         """Geometric Jacobian (6, 4) of ``point`` on one finger; links: (5, 4, 4) of that finger."""
         axes = np.einsum("jab,jb->ja", links[:4, :3, :3], self._axes[finger])  # (4, 3) palm frame
-        linear = np.cross(axes, point - links[:4, :3, 3])
+        linear = cross(axes, point - links[:4, :3, 3])
         return np.vstack([linear.T, axes.T])
