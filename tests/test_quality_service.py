@@ -87,9 +87,12 @@ def run_quality(router: str, tmp_path: Path, **overrides: Any) -> Iterator[Proc]
 
             def up() -> list[dict[str, Any]] | None:
                 try:
-                    return query_map(session, f"graspq/{RIG}/quality/status", 1.0)
+                    replies = query_map(session, f"graspq/{RIG}/quality/status", 1.0)
                 except RuntimeError:  # an error reply while an earlier run's session goes away
                     return None
+                # "starting" answers before evaluate, params and history are declared: a query
+                # then finds no queryable and gets no reply (a busy host made that a flaky test)
+                return replies if replies and replies[0].get("state") != "starting" else None
 
             try:
                 wait_for(up, timeout=60)
