@@ -146,16 +146,19 @@ def query_map(session: zenoh.Session, key: str, timeout: float = 5.0) -> list[di
     return out
 
 
+def status_when_up(session: zenoh.Session, rig: str, service: str, timeout: float = 1.0) -> dict[str, Any] | None:
+    """``service``'s status once it is up, its state past ``starting``; None while it is not. A
+    service answers status while ``starting``, before its other queryables are declared: a query
+    then finds none and gets no reply at all (docs/protocol.md; a busy host made that flaky)."""
+    try:
+        replies = query_map(session, f"graspq/{rig}/{service}/status", timeout=timeout)
+    except RuntimeError:  # a Zenoh timeout reply from a service still starting on a busy host
+        return None
+    return dict(replies[0]) if replies and replies[0].get("state") != "starting" else None
+
+
 def service_status(endpoint: str, rig: str, service: str, timeout: float = 15.0) -> dict[str, Any]:
-    """Wait until ``service`` answers its status query; return the reply."""
-    key = f"graspq/{rig}/{service}/status"
-
-    def ask(session: zenoh.Session) -> list[dict[str, Any]]:
-        try:
-            return query_map(session, key, timeout=1.0)
-        except RuntimeError:  # a Zenoh timeout reply from a service still starting on a busy host
-            return []
-
+    """Wait until ``service`` is up (``status_when_up``); return its status."""
     with client(endpoint) as session:
-        replies = wait_for(lambda: ask(session), timeout)
-        return dict(replies[0])
+        status: dict[str, Any] = wait_for(lambda: status_when_up(session, rig, service), timeout)
+        return status

@@ -326,13 +326,10 @@ class LoopbackRig:
 
 
 def answers(session: Any, rig: str, name: str) -> bool:
-    """True when service ``name`` answers its status query now."""
-    from tests.helpers import query_map
+    """True when service ``name`` is up now (``tests.helpers.status_when_up``)."""
+    from tests.helpers import status_when_up
 
-    try:
-        return bool(query_map(session, f"graspq/{rig}/{name}/status", timeout=2.0))
-    except RuntimeError:  # a reply error (e.g. Zenoh's timeout while the service starts): ask again
-        return False
+    return status_when_up(session, rig, name, timeout=2.0) is not None
 
 
 class MetricsLog(Closeable):

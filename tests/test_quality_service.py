@@ -24,7 +24,7 @@ from common.session import ZenohOptions
 from services.quality import evaluate
 from services.quality.params import QualityParams
 from services.quality.service import CHANNEL, FAIL_RUN, QualityConfig, QualityPipeline
-from tests.helpers import Proc, client, query_map, service_status, wait_for
+from tests.helpers import Proc, client, query_map, service_status, status_when_up, wait_for
 
 pytestmark = [pytest.mark.core, pytest.mark.timeout(90)]
 
@@ -84,18 +84,8 @@ def run_quality(router: str, tmp_path: Path, **overrides: Any) -> Iterator[Proc]
     config = settings_file(tmp_path, **overrides)
     with Proc("-m", "services.quality", "--connect", router, "--rig", RIG, "--config", str(config)) as proc:
         with client(router) as session:
-
-            def up() -> list[dict[str, Any]] | None:
-                try:
-                    replies = query_map(session, f"graspq/{RIG}/quality/status", 1.0)
-                except RuntimeError:  # an error reply while an earlier run's session goes away
-                    return None
-                # "starting" answers before evaluate, params and history are declared: a query
-                # then finds no queryable and gets no reply (a busy host made that a flaky test)
-                return replies if replies and replies[0].get("state") != "starting" else None
-
             try:
-                wait_for(up, timeout=60)
+                wait_for(lambda: status_when_up(session, RIG, "quality"), timeout=60)
             except TimeoutError:
                 raise TimeoutError(f"the quality service did not come up: {proc.output()}") from None
         yield proc
