@@ -1,6 +1,8 @@
 """Hand service rates: joints published over Zenoh by ``graspq hand --sim`` and driver sets over slcan, 5 s each.
 
-The slcan run is repeated beside CPU-bound processes (``--load N``, default 2), as on a busy lab PC,
+The service is then asked its status ten times a second for 30 s (the latency and the watchdog
+trips of the 30 ms position watchdog), idle and beside CPU-bound processes (``--load N``, default 2).
+The slcan run is repeated beside the same load, as on a busy lab PC,
 each time beside the same driver on python-can's own slcan bus (one byte per read call: the
 baseline of ``services/hand/bus.py``). ``--compare-head`` also runs the driver of the last commit
 (``git show HEAD:...``) the same way.
@@ -30,12 +32,15 @@ from benchlib import tree_cpu_seconds  # noqa: E402
 from common.messages import Joints  # noqa: E402
 from services.hand.driver import AllegroDriver, BusFault  # noqa: E402
 from services.hand.service import HandConfig  # noqa: E402
-from tests.helpers import Proc, client, service_status, start_router  # noqa: E402
+from tests.helpers import Proc, client, query_map, service_status, start_router  # noqa: E402
 
 SECONDS = 5.0
+STATUS_SECONDS = 30.0
 
 
-def bench_service() -> None:
+def bench_service(load: int = 0) -> dict[str, float]:
+    """Joints over Zenoh, then status queries 10 a second for STATUS_SECONDS (the fuzz rig's
+    check); returns the status latency's p99 and worst (s) and the watchdog trips."""
     proc, endpoint = start_router()
     with proc, Proc("-m", "services.hand", "--sim", "--connect", endpoint, "--rig", "bench") as hand:
         service_status(endpoint, "bench", "hand")
@@ -47,7 +52,7 @@ def bench_service() -> None:
             with lock:
                 stamps.append(msg.stamp)
 
-        with client(endpoint) as session:
+        with client(endpoint) as session, cpu_hogs(load):
             session.declare_subscriber("graspq/bench/hand/joints", on)
             time.sleep(1.0)
             with lock:
@@ -58,10 +63,28 @@ def bench_service() -> None:
             with lock:
                 n = len(stamps)
                 span = stamps[-1] - stamps[0] if n > 1 else 0.0
-        print(
-            f"hand --sim over zenoh: {n / (t1 - t0):.1f} joints msgs/s received (hand clock {n / span:.1f} Hz), "
-            f"service CPU {100 * (c1 - c0) / (t1 - t0):.0f} % of a core (its guardian and the simulator included)"
-        )
+            before = query_map(session, "graspq/bench/hand/status", timeout=10)[0]["counters"]
+            waits, unanswered, end = [], 0, time.monotonic() + STATUS_SECONDS
+            while time.monotonic() < end:
+                q0 = time.monotonic()
+                unanswered += not query_map(session, "graspq/bench/hand/status", timeout=10)
+                waits.append(time.monotonic() - q0)
+                time.sleep(0.1)
+            after = query_map(session, "graspq/bench/hand/status", timeout=10)[0]["counters"]
+    where = f"beside {load} CPU-bound processes" if load else "idle host"
+    print(
+        f"hand --sim over zenoh ({where}): {n / (t1 - t0):.1f} joints msgs/s received (hand clock "
+        f"{n / span:.1f} Hz), service CPU {100 * (c1 - c0) / (t1 - t0):.0f} % of a core (its guardian and "
+        "the simulator included)"
+    )
+    waits.sort()
+    p50, p99, worst = waits[len(waits) // 2], waits[int(0.99 * (len(waits) - 1))], waits[-1]
+    trips = after.get("can_watchdog", 0) - before.get("can_watchdog", 0)
+    print(
+        f"hand status ({where}, {len(waits)} queries in {STATUS_SECONDS:.0f} s): p50 {1e3 * p50:.1f} ms, "
+        f"p99 {1e3 * p99:.1f} ms, worst {1e3 * worst:.0f} ms, {unanswered} unanswered; watchdog trips {trips}"
+    )
+    return {"p99": p99, "worst": worst, "trips": trips}
 
 
 @contextlib.contextmanager
@@ -127,7 +150,11 @@ if __name__ == "__main__":
     parser.add_argument("--load", type=int, default=2, help="CPU-bound processes beside the loaded run")
     parser.add_argument("--compare-head", action="store_true", help="also run the last commit's driver")
     args = parser.parse_args()
-    bench_service()
+    idle, loaded = bench_service(), bench_service(args.load)
+    print(
+        f"hand status beside {args.load} CPU-bound processes against idle, same run: p99 "
+        f"{loaded['p99'] / idle['p99']:.1f}x, worst {loaded['worst'] / idle['worst']:.1f}x"
+    )
     old = head_driver() if args.compare_head else None
     for load in (0, args.load):  # each run beside the last commit's, so both see the same host
         bench_slcan(load=load)

@@ -11,7 +11,6 @@ process dies, :mod:`services.hand.guardian` zeroes the hand.
 from __future__ import annotations
 
 import logging
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -45,9 +44,6 @@ INTERFACES = tuple(name for name in CAN_BACKENDS if name in can.interfaces.VALID
 #: driver counters that are dropped frames (reported under "dropped" with these reasons)
 DROP_REASONS = ("unknown_id", "garbled", "v3", "foreign", "incomplete_set", "remote", "other_device")
 _BOOKKEEPING_S = 0.25
-#: GIL switch interval in the hand process: a thread waiting for the GIL (the control loop, when
-#: Zenoh callbacks run) gets it within this instead of Python's default 5 ms
-_SWITCH_INTERVAL_S = 0.0005
 
 
 @dataclass
@@ -297,7 +293,6 @@ def main(config: HandConfig) -> int:
     """Run the hand service until stopped; returns the exit code."""
     check_config(config)
     settings = load_settings(config.poses)
-    sys.setswitchinterval(_SWITCH_INTERVAL_S)
     sim: AllegroSimulator | None = None
     interface, channel = config.interface, config.channel
     if config.sim:
