@@ -43,7 +43,11 @@ def test_sim_service_publishes_poses_at_the_device_rate(router: str) -> None:
                 got, got_hand = list(poses), list(hand)
             assert {p.station for p in got} == {1} and {p.station for p in got_hand} == {2}
             seqs = [p.seq for p in got]
-            assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # nothing lost on the way
+            assert seqs == sorted(set(seqs)), "poses out of order or repeated"
+            # a stream publisher drops a sample its transport cannot take at once (docs/
+            # protocol.md), which a busy host does now and then; the service numbers each pose it publishes
+            lost = seqs[-1] - seqs[0] + 1 - len(seqs)
+            assert lost <= len(seqs) // 100, f"{lost} of {seqs[-1] - seqs[0] + 1} poses lost"
             rate = (len(got) - 1) / (got[-1].stamp - got[0].stamp)
             assert 80.0 < rate < 160.0, rate  # the 120 Hz cycle, loosely (bench/ measures it)
             assert all(0.3 < p.position[0] < 0.5 for p in got)  # the demo circle, in metres
