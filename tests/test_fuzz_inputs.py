@@ -298,7 +298,8 @@ def test_metrics_flow_after_the_fuzz(rig: LoopbackRig, session: zenoh.Session) -
             pytest.fail(f"{metrics.count()} metrics in 30 s after the fuzz; {rig_report(rig, session)}")
         # still flowing, not stopped: a starved simulated rig runs slower than the 100 Hz it is
         # set to (beside two CPU hogs its world ran at a quarter of real time: 10 metrics a second)
-        assert metrics.rate(3.0) > 2
+        rate = metrics.rate(3.0)
+        assert rate > 2, f"{rate:.1f} metrics a second after the fuzz; {rig_report(rig, session)}"
     check_alive(rig, session, log_sizes(rig))
     for name in rig.procs:
         assert service_status(rig.endpoint, RIG, name)["state"] != "error", name
