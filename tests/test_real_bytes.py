@@ -50,6 +50,8 @@ PRESS = {"index": [1.0, -1.5, 0.75], "middle": [0.9, 1.6, 0.65], "ring": [0.0, 0
 PALM_POS, PALM_QUAT = [0.3, -0.1, 0.2], [0.9238795, 0.0, 0.0, 0.3826834]
 OBJ_POS, OBJ_QUAT = [0.36, -0.05, 0.24], [0.9659258, 0.0, 0.258819, 0.0]
 RADIUS = 0.010
+#: metrics sets averaged for the contacts a press gives
+SETS = 20
 
 
 def recording(unloaded: int = 300, pressed: int = 300) -> tuple[bytes, list[bytes]]:
@@ -254,20 +256,24 @@ def test_daq_bytes_through_tactile_and_quality_give_the_contacts(router: str, da
             wait_for(lambda: any(m["fingers"].get("thumb") == "contact" for m in got), timeout=60)
             time.sleep(0.3)
             latest = got[-1]
+            pressed = [m for m in got if m["fingers"] == latest["fingers"]][-SETS:]
             status = service_status(router, RIG, "tactile")
         assert status["tare"]["state"] == "tared" and not status["sign_check"]
         assert latest["fingers"] == {"index": "contact", "middle": "contact", "ring": "no_contact", "thumb": "contact"}
+        assert len(pressed) == SETS, f"{len(pressed)} sets with the press on"
         frames = HandModel.right().sensor_frames(Q)
         obj_palm = invert(pose_matrix(OBJ_POS, OBJ_QUAT)) @ pose_matrix(PALM_POS, PALM_QUAT)
-        by_finger = {c["finger"]: c for c in latest["contacts"]}
         for finger in ("index", "middle", "thumb"):
             i = FINGERS.index(finger)
             f = np.asarray(PRESS[finger])
+            # the mean of the last SETS sets: one sample's noise (0.005 N an axis, and the tare's)
+            # reached the 0.02 N tolerance once in many runs
+            mine = [next(c for c in m["contacts"] if c["finger"] == finger) for m in pressed]
             point = frames[i, :3, 3] + RADIUS * frames[i, :3, :3] @ (f / np.linalg.norm(f))
-            np.testing.assert_allclose(by_finger[finger]["position"], obj_palm[:3, :3] @ point + obj_palm[:3, 3],
-                                       atol=1e-4)  # fmt: skip
-            np.testing.assert_allclose(by_finger[finger]["force"], obj_palm[:3, :3] @ frames[i, :3, :3] @ f,
-                                       atol=0.02)  # fmt: skip
+            np.testing.assert_allclose(np.mean([c["position"] for c in mine], axis=0),
+                                       obj_palm[:3, :3] @ point + obj_palm[:3, 3], atol=1e-4)  # fmt: skip
+            np.testing.assert_allclose(np.mean([c["force"] for c in mine], axis=0),
+                                       obj_palm[:3, :3] @ frames[i, :3, :3] @ f, atol=0.02)  # fmt: skip
         assert latest["unit"]["force_closure"]
         assert tactile_proc.stop() == 0 and quality_proc.stop() == 0
 
