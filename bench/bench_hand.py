@@ -27,7 +27,7 @@ import can
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from benchlib import tree_cpu_seconds  # noqa: E402
+from benchlib import percentile, tree_cpu_seconds  # noqa: E402
 
 from common.messages import Joints  # noqa: E402
 from services.hand.driver import AllegroDriver, BusFault  # noqa: E402
@@ -40,7 +40,8 @@ STATUS_SECONDS = 30.0
 
 def bench_service(load: int = 0) -> dict[str, float]:
     """Joints over Zenoh, then status queries 10 a second for STATUS_SECONDS (the fuzz rig's
-    check); returns the status latency's p99 and worst (s) and the watchdog trips."""
+    check); returns the status latency's p99 and worst (s). A query that times out counts as
+    unanswered, its wait as the timeout."""
     proc, endpoint = start_router()
     with proc, Proc("-m", "services.hand", "--sim", "--connect", endpoint, "--rig", "bench") as hand:
         service_status(endpoint, "bench", "hand")
@@ -67,7 +68,10 @@ def bench_service(load: int = 0) -> dict[str, float]:
             waits, unanswered, end = [], 0, time.monotonic() + STATUS_SECONDS
             while time.monotonic() < end:
                 q0 = time.monotonic()
-                unanswered += not query_map(session, "graspq/bench/hand/status", timeout=10)
+                try:
+                    unanswered += not query_map(session, "graspq/bench/hand/status", timeout=10)
+                except RuntimeError:  # Zenoh's timeout reply: the service did not answer in 10 s
+                    unanswered += 1
                 waits.append(time.monotonic() - q0)
                 time.sleep(0.1)
             after = query_map(session, "graspq/bench/hand/status", timeout=10)[0]["counters"]
@@ -77,14 +81,13 @@ def bench_service(load: int = 0) -> dict[str, float]:
         f"{n / span:.1f} Hz), service CPU {100 * (c1 - c0) / (t1 - t0):.0f} % of a core (its guardian and "
         "the simulator included)"
     )
-    waits.sort()
-    p50, p99, worst = waits[len(waits) // 2], waits[int(0.99 * (len(waits) - 1))], waits[-1]
+    p50, p99, worst = percentile(waits, 0.5), percentile(waits, 0.99), max(waits)
     trips = after.get("can_watchdog", 0) - before.get("can_watchdog", 0)
     print(
         f"hand status ({where}, {len(waits)} queries in {STATUS_SECONDS:.0f} s): p50 {1e3 * p50:.1f} ms, "
         f"p99 {1e3 * p99:.1f} ms, worst {1e3 * worst:.0f} ms, {unanswered} unanswered; watchdog trips {trips}"
     )
-    return {"p99": p99, "worst": worst, "trips": trips}
+    return {"p99": p99, "worst": worst}
 
 
 @contextlib.contextmanager
