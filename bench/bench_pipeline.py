@@ -87,9 +87,10 @@ def run(overrides: dict[str, Any]) -> tuple[float, float, float] | None:
             "--log-level",
             "WARNING",
         ) as quality:
-            service_status(endpoint, RIG, "quality")
+            band_pid = service_status(endpoint, RIG, "quality").get("band", {}).get("pid")
             rss_start = rss_mib(quality.pid)
             cpu_start, wall_start = cpu_seconds(quality.pid), time.monotonic()
+            band_start = cpu_seconds(band_pid) if band_pid else 0.0
             samples: list[tuple[float, float, float, float, float]] = []
             lock = threading.Lock()
 
@@ -118,6 +119,10 @@ def run(overrides: dict[str, Any]) -> tuple[float, float, float] | None:
                 status = client.status("quality")
             rss_end = rss_mib(quality.pid)
             cpu_share = (cpu_seconds(quality.pid) - cpu_start) / (time.monotonic() - wall_start)
+            band_share, band_rss = 0.0, 0.0
+            if band_pid and band_pid == status.get("band", {}).get("pid"):  # the same child throughout
+                band_share = (cpu_seconds(band_pid) - band_start) / (time.monotonic() - wall_start)
+                band_rss = rss_mib(band_pid)
             quality.stop()
     with lock:
         data = np.array(samples)
@@ -167,6 +172,8 @@ def run(overrides: dict[str, Any]) -> tuple[float, float, float] | None:
         print("pipeline: no Monte Carlo block (the band is off)")
     print(f"pipeline: quality service memory {rss_start:.0f} MiB at start, {rss_end:.0f} MiB after the run")
     print(f"pipeline: quality service CPU {100 * cpu_share:.0f} % of one core, from the first sample to the end")
+    if band_rss:
+        print(f"pipeline: its Monte Carlo process CPU {100 * band_share:.0f} % of one core, memory {band_rss:.0f} MiB")
     counters = status["counters"]
     print(
         f"pipeline: forces received {counters.get('received_forces')}, "

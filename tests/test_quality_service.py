@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
+import signal
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -593,3 +595,49 @@ def test_oversized_deep_and_odd_inputs_are_answered_and_counted(router: str, qua
     assert dropped["bad_evaluate_request"] == 2 and dropped["oversized_evaluate"] == 1, dropped
     assert dropped["oversized_params_query"] == 1, dropped
     assert not [reason for reason in dropped if reason.startswith("callback_error")], dropped
+
+
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie counts as ended)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(") ", 1)[1][0] != "Z"
+    except (FileNotFoundError, IndexError):
+        return False
+
+
+def test_the_band_comes_from_a_process_of_its_own_restarted_when_it_dies(router: str, quality: Proc) -> None:
+    """The Monte Carlo blocks are computed in a child process (so they never hold the metrics'
+    GIL): its pid is in the status, a killed child is started again and the blocks resume, and
+    stopping the service ends it."""
+    with client(router) as session:
+        fake = Fake(session)
+        got: list[dict[str, Any]] = []
+        with Client(RIG, [router]) as c:
+            c.subscribe(got.append)
+
+            def block_after(t: float) -> dict[str, Any] | None:
+                fake.send(time.time())
+                time.sleep(0.005)
+                return next((m for m in reversed(got) if "mc" in m and m["mc"]["stamp"] > t), None)
+
+            first = wait_for(lambda: block_after(0.0), timeout=60)
+            assert first["mc"]["n"] == 59 and first["mc"]["unit"]["q_lrw"]["q05"] <= first["unit"]["q_lrw"]
+            band = status_of(session)["band"]
+            assert band["pid"] is not None and band["pid"] != quality.pid and _alive(band["pid"])
+            assert band["restarts"] == 0 and band["blocks"] >= 1
+            os.kill(band["pid"], signal.SIGKILL)
+            killed = time.time()
+            wait_for(lambda: block_after(killed), timeout=30)
+            again = status_of(session)["band"]
+            assert again["restarts"] == 1 and again["pid"] not in (None, band["pid"]) and _alive(again["pid"])
+    assert quality.stop() == 0, quality.output()
+    assert not _alive(again["pid"])
+
+
+def test_a_killed_service_leaves_no_band_process(router: str, tmp_path: Path) -> None:
+    with run_quality(router, tmp_path) as proc, client(router) as session:
+        fake = Fake(session)
+        pid = wait_for(lambda: fake.send(time.time()) or status_of(session)["band"]["pid"], timeout=30)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.popen.wait(10)
+        assert wait_for(lambda: not _alive(pid), timeout=10)

@@ -18,6 +18,7 @@ import zenoh
 from common.messages import ENCODING, FINGERS, Forces, Joints, MessageError, Pose, decode_payload, pack
 from common.service import Service, ServiceConfig
 from common.sync import LateRun, PoseBuffer, StampBounds, StreamBuffer
+from services.quality.band import BandProcess
 from services.quality.core.contacts import Contact, ContactModel, contacts, refusals, slipping
 from services.quality.core.uncertainty import Decimated, Grasp, with_lower_bounds
 from services.quality.history import MetricsRing, parse_history_parameters
@@ -130,7 +131,9 @@ class QualityPipeline:
         self._seq = 0
         self._next_time = 0.0
         self._metrics_pub: zenoh.Publisher | None = None
-        self.band = Decimated(self._band_failed)  # the Monte Carlo block, on a thread of its own
+        #: the Monte Carlo block: paced by a thread of its own, computed in a process of its own (band.py)
+        self.band_process = BandProcess(svc.stop)
+        self.band = Decimated(self._band_failed, compute=self.band_process)
         #: the clock that stamps are checked against (a recording's receive time when re-scoring)
         self.clock: Callable[[], float] = time.time
         #: seq of the newest sample received on each stream: a set's ``inputs``, which lets
@@ -569,8 +572,13 @@ class QualityPipeline:
         max_age = max(1.0, 5.0 / model.rate) if model.rate > 0 else 0.0
         return self.band.latest(self.clock(), max_age)
 
+    def band_status(self) -> dict[str, Any]:
+        """The Monte Carlo process: its pid (None: not started, or ended), restarts, blocks given."""
+        return {"pid": self.band_process.pid, "restarts": self.band_process.restarts, "blocks": self.band.blocks}
+
     def _band_failed(self, exc: BaseException) -> None:
-        self.svc.counters.drop("band_error", f"{type(exc).__name__}: {exc}"[:200], self.svc.log)
+        if not self.svc.stop.is_set():  # a block cut short by the stop is no error
+            self.svc.counters.drop("band_error", f"{type(exc).__name__}: {exc}"[:200], self.svc.log)
 
     def _map_of(self, params: QualityParams) -> dict[str, Any]:
         """params.to_map(), made again only when the params change (``asdict`` is costly at 1 kHz;
@@ -586,13 +594,17 @@ class QualityPipeline:
         self._metrics_pub = self.svc.publisher(self.svc.keys.metrics, stream=True)
         self._worker = threading.Thread(target=self._work, name="quality-worker", daemon=True)
         self._worker.start()
+        self.band_process.start()
         self.band.start(self.svc.stop)
-        while not self.svc.wait(WATCH_PERIOD):
-            self._watch()
-        if self._forces_sub is not None:
-            self._forces_sub.undeclare()  # closes the channel, which ends the worker's recv()
-        self._worker.join(10.0)
-        self.band.join(10.0)
+        try:
+            while not self.svc.wait(WATCH_PERIOD):
+                self._watch()
+            if self._forces_sub is not None:
+                self._forces_sub.undeclare()  # closes the channel, which ends the worker's recv()
+            self._worker.join(10.0)
+            self.band.join(10.0)
+        finally:
+            self.band_process.close()
         if self._failure is not None:
             raise self._failure
 
@@ -723,6 +735,7 @@ def main(config: QualityConfig) -> int:
         svc.add_status("streams", pipeline.stream_status)
         svc.add_status("params", lambda: pipeline.params.to_map())
         svc.add_status("params_source", lambda: pipeline.params_source)
+        svc.add_status("band", pipeline.band_status)
         svc.set_device(
             fingers=list(FINGERS),
             hand=config.contact.hand.side if hasattr(config.contact.hand, "side") else "right",

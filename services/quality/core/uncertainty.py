@@ -45,7 +45,7 @@ from .wrenches import Array, as_rows
 
 CASES = ("unit", "measured")
 MODELS = ("q_lrw", "q_lrw_sum")
-#: the nice value of the Monte Carlo thread (``Decimated``), over the service's own
+#: the nice value of the Monte Carlo block's thread (``Decimated``) and process (services/quality/band.py)
 BAND_NICE = 10
 #: a value's change one step either way along its gradient may differ from its facet's slopes by
 #: this much (relative) before another facet is taken to take over within the step (``_kinked``)
@@ -702,13 +702,23 @@ class Decimated:
     ``model.rate`` (and never more than half the time: the next block waits at least as long as
     the last one took), and ``latest`` gives the newest block with its age."""
 
-    def __init__(self, on_error: Any = None, seed: int = 0) -> None:
+    def __init__(self, on_error: Any = None, seed: int = 0, compute: Any = None) -> None:
         self._job: tuple[Grasp, ErrorModel, int, float] | None = None
         self._block: dict[str, Any] | None = None
         self._draws = Draws(seed)
         self._on_error = on_error
+        #: ``compute(grasp, model) -> block``: ``self.block`` on this thread unless given (the
+        #: quality service gives a process of its own, services/quality/band.py)
+        self._compute = self.block if compute is None else compute
         self._thread: Any = None
         self.blocks = 0
+
+    def block(self, grasp: Grasp, model: ErrorModel) -> dict[str, Any]:
+        """One block for ``grasp``: ``band`` over this object's draws."""
+        # a finger keeps its row of the draws (4 rows: the hand's fingers) as others come and go
+        slots = grasp.positions.shape[0] if grasp.slots is None else max(4, int(np.max(grasp.slots)) + 1)
+        rcv = 1 if grasp.receivers is None else len(grasp.receivers)
+        return band(grasp, model, self._draws.get(model.samples, slots, rcv, model.window))
 
     def submit(self, grasp: Grasp | None, model: ErrorModel, seq: int, stamp: float) -> None:
         """The newest set's grasp (None: no contact, the blocks stop and the last one ages)."""
@@ -743,18 +753,15 @@ class Decimated:
                 continue
             grasp, model, seq, stamp = job
             started = time.perf_counter()
+            block: dict[str, Any] | None = None
             try:
-                # a finger keeps its row of the draws (4 rows: the hand's fingers) as others come and go
-                slots = grasp.positions.shape[0] if grasp.slots is None else max(4, int(np.max(grasp.slots)) + 1)
-                rcv = 1 if grasp.receivers is None else len(grasp.receivers)
-                block = band(grasp, model, self._draws.get(model.samples, slots, rcv, model.window))
-            except (ValueError, np.linalg.LinAlgError) as exc:
+                block = self._compute(grasp, model)
+            except Exception as exc:  # this block is lost, counted by on_error; the next one is due as usual
                 if self._on_error is not None:
                     self._on_error(exc)
-                done = job
-                continue
             spent = time.perf_counter() - started
-            self._block = {**block, "seq": seq, "stamp": stamp, "compute_time": spent}
-            self.blocks += 1
+            if block is not None:
+                self._block = {**block, "seq": seq, "stamp": stamp, "compute_time": spent}
+                self.blocks += 1
             done = job
             stop.wait(max(1.0 / model.rate - spent, spent))
