@@ -41,15 +41,24 @@ def all_up(rig: LoopbackRig) -> None:
 def at_pose(session: zenoh.Session, rig: str, target: np.ndarray, timeout: float) -> dict[str, Any]:
     """Wait for a hand/joints sample at ``target`` (within 0.03 rad); return its status map."""
     found: list[dict[str, Any]] = []
+    last: list[tuple[float, dict[str, Any]]] = []  # the newest sample's distance from the target, status
 
     def on(sample: zenoh.Sample) -> None:
         msg = Joints.decode(sample.payload.to_bytes())
-        if float(np.max(np.abs(np.asarray(msg.position) - target))) < 0.03:
+        off = float(np.max(np.abs(np.asarray(msg.position) - target)))
+        last[:] = [(off, dict(msg.status or {}))]
+        if off < 0.03:
             found.append(dict(msg.status or {}))
 
     sub = session.declare_subscriber(f"graspq/{rig}/hand/joints", on)
     try:
         wait_for(lambda: found, timeout=timeout)
+    except TimeoutError:
+        hand = query_map(session, f"graspq/{rig}/hand/status")[0]
+        raise AssertionError(
+            f"the hand was not at the pose within {timeout} s: newest joints (max error rad, status) {last}; "
+            f"hand state {hand.get('state')} ({hand.get('detail')}), control {hand.get('control')}"
+        ) from None
     finally:
         sub.undeclare()
     return found[-1]

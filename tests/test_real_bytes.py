@@ -97,6 +97,9 @@ class Player:
 
     def _run(self) -> None:
         fd = self.pty.master
+        # a DAQ's bytes are lost when nobody reads them: a full pty must not block the player,
+        # which then could not see its stop
+        os.set_blocking(fd, False)
         commands = p.CommandParser()
         while not self._stop.is_set():  # wait for the driver's config packet
             ready, _, _ = select.select([fd], [], [], 0.05)

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from common.errors import GraspqError
 from services.quality.core.uncertainty import BAND_NICE, Decimated, ErrorModel, Grasp, grasp_of_arrays
 
 log = logging.getLogger("graspq.quality.band")
@@ -40,7 +41,7 @@ CLOSE_TIMEOUT = 2.0
 _ROOT = Path(__file__).resolve().parents[2]
 
 
-class BandError(RuntimeError):
+class BandError(GraspqError, RuntimeError):
     """A block the child could not give: its error, or the child's end."""
 
 
