@@ -28,6 +28,9 @@ log = logging.getLogger(__name__)
 #: bytes accepted on a subscriber or queryable unless it says otherwise (the largest graspq
 #: message, a metrics map with 16 contacts, is a few KiB)
 DEFAULT_MAX_BYTES = 64 * 1024
+#: inputs a subscriber or queryable holds while its thread is busy (``Service.serve``); beyond
+#: that the oldest is dropped (a dropped query ends at once without a reply)
+INBOX = 256
 
 
 @dataclass
@@ -109,7 +112,11 @@ class Service(Closeable):
             raise
         session = self._session
         self._declared.append(session.liveliness().declare_token(self.keys.alive(self.name)))
-        self._declared.append(session.declare_queryable(self.keys.status(self.name), self._answer_status))
+        self.serve(
+            session.declare_queryable(self.keys.status(self.name), zenoh.handlers.RingChannel(INBOX)),
+            "status",
+            self._answer_status,
+        )
         self.log.info(
             "%s up on rig %r (zenoh %s, %s)",
             self.name,
@@ -160,6 +167,29 @@ class Service(Closeable):
         self._declared.append(entity)
         return entity
 
+    def serve(self, entity: Any, name: str, handle: Callable[[Any], None]) -> Any:
+        """Declare ``entity`` (a subscriber or queryable with a ``RingChannel`` handler) and run
+        ``handle`` on each of its inputs, in order, on a thread of its own until it is undeclared.
+
+        Not a Python callback: zenoh-python runs one on a thread of its own behind a FIFO of 256
+        inputs, and when the callback falls behind, the full FIFO blocks Zenoh's receive task and
+        with it every key of the session (400 evaluate queries at once stopped the quality
+        service's metrics and its status for 12 s; docs/performance.md). A ring never blocks the
+        receive task: when ``handle`` falls behind by ``INBOX`` inputs, the oldest is dropped."""
+        inputs = entity.handler
+
+        def run() -> None:
+            while True:
+                try:
+                    item = inputs.recv()  # the GIL is released while it waits
+                except zenoh.ZError:  # undeclared, or the session closed
+                    return
+                handle(item)
+                del item  # a query is answered for good when its last reference goes
+
+        threading.Thread(target=run, name=f"{self.name}-{name}", daemon=True).start()
+        return self.declare(entity)
+
     def publisher(self, key: str, *, drop: bool = False, stream: bool | None = None) -> zenoh.Publisher:
         """A msgpack publisher; ``drop`` lets a congested stream lose its oldest samples. Express:
         each sample is sent at once rather than batched (the streams are small and latency-bound;
@@ -181,8 +211,10 @@ class Service(Closeable):
         *,
         name: str,
         max_bytes: int = DEFAULT_MAX_BYTES,
+        inbox: int = INBOX,
     ) -> zenoh.Subscriber:
-        """A subscriber whose callback can neither be flooded with a huge payload nor raise.
+        """A subscriber whose handler can neither be flooded with a huge payload nor raise, nor
+        stall the session when it falls behind (``serve``; ``inbox``: the samples it may hold).
 
         A payload over ``max_bytes`` is dropped as ``oversized_<name>`` before ``handler`` sees
         it; any exception from ``handler`` is counted as ``callback_error_<name>`` and logged
@@ -199,7 +231,7 @@ class Service(Closeable):
             except Exception as exc:  # a callback that raises is a bad input, never a dead service
                 self.counters.drop(f"callback_error_{name}", f"{type(exc).__name__}: {exc}"[:200], self.log)
 
-        return self.declare(self.session.declare_subscriber(key, guarded))
+        return self.serve(self.session.declare_subscriber(key, zenoh.handlers.RingChannel(inbox)), name, guarded)
 
     def queryable(
         self,
@@ -210,7 +242,8 @@ class Service(Closeable):
         max_bytes: int = DEFAULT_MAX_BYTES,
     ) -> zenoh.Queryable:
         """A queryable that always answers: an oversized payload or an exception in ``handler``
-        gets an error reply (counted as ``oversized_<name>`` / ``callback_error_<name>``)."""
+        gets an error reply (counted as ``oversized_<name>`` / ``callback_error_<name>``); a
+        handler that falls behind delays only its own queries (``serve``)."""
 
         def guarded(query: zenoh.Query) -> None:
             try:
@@ -225,7 +258,7 @@ class Service(Closeable):
                 with contextlib.suppress(Exception):
                     query.reply_err(f"{key}: internal error ({type(exc).__name__}); see the service log")
 
-        return self.declare(self.session.declare_queryable(key, guarded))
+        return self.serve(self.session.declare_queryable(key, zenoh.handlers.RingChannel(INBOX)), name, guarded)
 
     def publish(self, pub: zenoh.Publisher, msg: Message | dict[str, Any]) -> None:
         pub.put(msg.encode() if isinstance(msg, Message) else pack(msg))

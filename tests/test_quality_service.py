@@ -6,6 +6,7 @@ import contextlib
 import json
 import os
 import signal
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -641,3 +642,56 @@ def test_a_killed_service_leaves_no_band_process(router: str, tmp_path: Path) ->
         os.kill(proc.pid, signal.SIGKILL)
         proc.popen.wait(10)
         assert wait_for(lambda: not _alive(pid), timeout=10)
+
+
+def test_a_flood_of_evaluate_queries_stops_neither_the_metrics_nor_the_status(router: str, quality: Proc) -> None:
+    """400 band-heavy evaluate queries at once (several seconds of work) used to fill the
+    evaluate callback's queue, which blocked Zenoh's receive path: no metrics and no status for
+    12 s. Now only the evaluate queries wait."""
+    heavy = {
+        "mu": 0.5,
+        "edges": 6,
+        "contacts": [
+            {"position": [0.03, 0, 0], "force": [-1, 0, 0]},
+            {"position": [-0.015, 0.026, 0], "force": [0.5, -0.866, 0]},
+            {"position": [-0.015, -0.026, 0], "force": [0.5, 0.866, 0.1]},
+        ],
+        "uncertainty": {"samples": 300},
+    }
+    with client(router) as session:
+        fake = Fake(session)
+        got: list[float] = []
+        stop = threading.Event()
+
+        def feed() -> None:
+            for _ in range(3000):  # at most 30 s
+                if stop.wait(0.01):
+                    return
+                fake.send(time.time())
+
+        with Client(RIG, [router]) as c:
+            c.subscribe(lambda m: got.append(time.monotonic()))
+            feeder = threading.Thread(target=feed, daemon=True)
+            feeder.start()
+            try:
+                wait_for(lambda: len(got) > 10, timeout=20)
+                payload = json.dumps(heavy).encode()
+                pending = [
+                    session.get(f"graspq/{RIG}/quality/evaluate", payload=payload, timeout=60) for _ in range(400)
+                ]
+                flood = time.monotonic()
+                waits = []
+                for _ in range(8):
+                    asked = time.monotonic()
+                    replies = list(session.get(f"graspq/{RIG}/quality/status", timeout=5.0))
+                    waits.append((time.monotonic() - asked, len(replies)))
+                    time.sleep(0.5)
+                during = [t for t in got if t > flood]
+                end = time.monotonic()
+            finally:
+                stop.set()
+                feeder.join(5)
+        del pending
+    gaps = np.diff([flood, *during, end])
+    assert len(during) > 0 and gaps.max() < 2.0, f"the metrics stopped for {gaps.max():.1f} s during the flood"
+    assert all(n == 1 and took < 2.0 for took, n in waits), f"status (s, replies) during the flood: {waits}"

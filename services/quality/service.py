@@ -594,7 +594,9 @@ class QualityPipeline:
         self._metrics_pub = self.svc.publisher(self.svc.keys.metrics, stream=True)
         self._worker = threading.Thread(target=self._work, name="quality-worker", daemon=True)
         self._worker.start()
-        self.band_process.start()
+        model = self.params.uncertainty
+        if model.enabled and model.rate > 0.0:  # else the child starts with the first block asked for
+            self.band_process.start()
         self.band.start(self.svc.stop)
         try:
             while not self.svc.wait(WATCH_PERIOD):
