@@ -102,7 +102,7 @@ class Client(Closeable):
     def _one(self, selector: str, payload: Any = None, timeout: float = 5.0) -> Any:
         replies = get(self._session, selector, payload, timeout)
         if not replies:
-            raise QueryError(f"{selector}: no reply within {timeout} s (is the service up?)")
+            raise QueryError(f"{selector}: no reply within {timeout} s (is the service up and not flooded?)")
         return replies[0]
 
     def latest(self, timeout: float = 5.0) -> dict[str, Any]:

@@ -38,6 +38,8 @@ log = logging.getLogger("graspq.recorder")
 ITEM_OVERHEAD = 200
 #: the largest sample recorded; the largest graspq message (metrics with 16 contacts) is a few KiB
 MAX_SAMPLE = 256 * 1024
+#: samples the recorder's subscriber holds while its thread is busy (Service.subscribe): some seconds of streams
+RECORD_INBOX = 65536
 #: the longest jump in a key's seq counted as samples lost before the recorder; a longer one is a
 #: restarted publisher (its seq starts again)
 MAX_SEQ_GAP = 100_000
@@ -275,7 +277,7 @@ def record(config: RecordConfig) -> int:
                         buffer.put(time.time_ns(), str(sample.key_expr), sample.payload.to_bytes())
 
                 for key in config.keys:
-                    svc.subscribe(key, on_sample, name="record", max_bytes=MAX_SAMPLE)
+                    svc.subscribe(key, on_sample, name="record", max_bytes=MAX_SAMPLE, inbox=RECORD_INBOX)
                 svc.set_state("running", f"recording {', '.join(config.keys)} to {path}")
                 while not svc.wait(config.progress):
                     show()
