@@ -628,7 +628,13 @@ def test_the_band_comes_from_a_process_of_its_own_restarted_when_it_dies(router:
             assert band["restarts"] == 0 and band["blocks"] >= 1
             os.kill(band["pid"], signal.SIGKILL)
             killed = time.time()
-            wait_for(lambda: block_after(killed), timeout=30)
+            try:
+                wait_for(lambda: block_after(killed), timeout=60)
+            except TimeoutError:
+                now = status_of(session)
+                raise AssertionError(
+                    f"no block after the kill: {now['band']}, dropped {now['counters']['dropped']}"
+                ) from None
             again = status_of(session)["band"]
             assert again["restarts"] == 1 and again["pid"] not in (None, band["pid"]) and _alive(again["pid"])
     assert quality.stop() == 0, quality.output()

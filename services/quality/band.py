@@ -7,7 +7,7 @@ fell from about 1 kHz to 830-860 Hz and its p50 latency rose from 1.6 to 4.2-4.6
 (docs/performance.md). The child runs at ``BAND_NICE``, keeps its own draws (the band's window),
 and ends when the service closes the socket between them or when the service is gone.
 
-Run by the service as ``python -m services.quality.band <fd> <seed>``; not a command for users.
+Started by the service (``BandProcess``); not a command for users.
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -39,6 +38,14 @@ BLOCK_TIMEOUT = 60.0
 #: s the child gets to end by itself when the service closes it, before it is killed
 CLOSE_TIMEOUT = 2.0
 _ROOT = Path(__file__).resolve().parents[2]
+#: the child's first lines, before its imports (a few seconds on a busy host): die with the
+#: service (PR_SET_PDEATHSIG, SIGKILL: it holds nothing to clean up), leave Ctrl-C to the service
+_BOOT = (
+    "import ctypes, signal, sys; "
+    "ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL, 0, 0, 0); "
+    "signal.signal(signal.SIGINT, signal.SIG_IGN); "
+    "from services.quality.band import main; sys.exit(main(sys.argv[1:]))"
+)
 
 
 class BandError(GraspqError, RuntimeError):
@@ -112,7 +119,7 @@ class BandProcess:
             env["PYTHONPATH"] = os.pathsep.join(filter(None, (str(_ROOT), env.get("PYTHONPATH"))))
             with theirs:
                 self._child = subprocess.Popen(
-                    [sys.executable, "-m", "services.quality.band", str(theirs.fileno()), str(self._seed)],
+                    [sys.executable, "-c", _BOOT, str(theirs.fileno()), str(self._seed), str(os.getpid())],
                     pass_fds=(theirs.fileno(),), env=env, stdin=subprocess.DEVNULL,
                 )  # fmt: skip
             self._conn = Connection(ours.detach())
@@ -168,15 +175,14 @@ def _warm() -> None:
 
 
 def main(argv: list[str]) -> int:
-    if len(argv) != 2 or not all(a.isdigit() for a in argv):
-        print("usage: python -m services.quality.band <fd> <seed> (started by the quality service)", file=sys.stderr)
+    """The child: ``argv`` is the socket's fd, the seed of the draws and the service's pid."""
+    if len(argv) != 3 or not all(a.isdigit() for a in argv):
+        print("usage: <fd> <seed> <service pid> (the quality service starts this process)", file=sys.stderr)
         return 2
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C reaches the service, which closes this process
+    parent = int(argv[2])
+    if os.getppid() != parent:  # the service died before the death signal was set
+        return 0
+    _warm()  # at the service's priority, so that the first block is ready within seconds
     with contextlib.suppress(OSError):
         os.setpriority(os.PRIO_PROCESS, 0, BAND_NICE)
-    _warm()
-    return serve(Connection(int(argv[0])), int(argv[1]), os.getppid())
-
-
-if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    return serve(Connection(int(argv[0])), int(argv[1]), parent)
