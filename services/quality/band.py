@@ -2,8 +2,7 @@
 
 The quality service's ``Decimated`` thread hands each block's job (the newest set's grasp and the
 error model) to a child process and waits for the block. In the service's own process the
-block's numpy and Python work held the GIL the 1 kHz worker needs: with the band on, the pipeline
-fell from about 1 kHz to 830-860 Hz and its p50 latency rose from 1.6 to 4.2-4.6 ms
+block's numpy and Python work held the GIL the 1 kHz worker needs, which slowed the metrics
 (docs/performance.md). The child runs at ``BAND_NICE``, keeps its own draws (the band's window),
 and ends when the service closes the socket between them or when the service is gone.
 
@@ -33,8 +32,9 @@ log = logging.getLogger("graspq.quality.band")
 
 #: s between two starts of the child, so a child that cannot start is not restarted in a loop
 RESTART_AFTER = 1.0
-#: s a block may take before its child is taken to be stuck, ended and started again
-BLOCK_TIMEOUT = 60.0
+#: s a block may take before its child is taken to be stuck, ended and started again (a niced
+#: block on a host kept busy by other work can take tens of seconds)
+BLOCK_TIMEOUT = 600.0
 #: s the child gets to end by itself when the service closes it, before it is killed
 CLOSE_TIMEOUT = 2.0
 _ROOT = Path(__file__).resolve().parents[2]
