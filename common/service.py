@@ -171,11 +171,11 @@ class Service(Closeable):
         """Declare ``entity`` (a subscriber or queryable with a ``RingChannel`` handler) and run
         ``handle`` on each of its inputs, in order, on a thread of its own until it is undeclared.
 
-        Not a Python callback: zenoh-python runs one on a thread of its own behind a FIFO of 256
-        inputs, and when the callback falls behind, the full FIFO blocks Zenoh's receive task and
-        with it every key of the session (400 evaluate queries at once stopped the quality
-        service's metrics and its status for 12 s; docs/performance.md). A ring never blocks the
-        receive task: when ``handle`` falls behind by ``INBOX`` inputs, the oldest is dropped."""
+        Not a Python callback: zenoh-python runs one on a thread of its own behind a bounded FIFO,
+        and when the callback falls behind, the full FIFO blocks Zenoh's receive task and with it
+        every key of the session (a flood of evaluate queries stopped the quality service's
+        metrics; docs/performance.md). A ring never blocks the receive task: when ``handle``
+        falls behind by ``INBOX`` inputs, the oldest is dropped."""
         inputs = entity.handler
 
         def run() -> None:

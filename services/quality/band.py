@@ -23,10 +23,9 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from common.errors import GraspqError
-from services.quality.core.uncertainty import BAND_NICE, Decimated, ErrorModel, Grasp, grasp_of_arrays
+from services.quality.core.uncertainty import BAND_NICE, Decimated, ErrorModel, Grasp
+from services.quality.warm_up import warm_up
 
 log = logging.getLogger("graspq.quality.band")
 
@@ -168,12 +167,6 @@ def serve(conn: Connection, seed: int, parent: int) -> int:
             return 0
 
 
-def _warm() -> None:
-    """Load the compiled core from its cache with one small block, so the first real one is not late."""
-    p = np.array([[0.03, 0.0, 0.0], [-0.015, 0.026, 0.0], [-0.015, -0.026, 0.0]])
-    Decimated().block(grasp_of_arrays(p, -50.0 * p, 0.5, 4, 20.0, np.zeros(3)), ErrorModel().updated({"samples": 2}))
-
-
 def main(argv: list[str]) -> int:
     """The child: ``argv`` is the socket's fd, the seed of the draws and the service's pid."""
     if len(argv) != 3 or not all(a.isdigit() for a in argv):
@@ -182,7 +175,7 @@ def main(argv: list[str]) -> int:
     parent = int(argv[2])
     if os.getppid() != parent:  # the service died before the death signal was set
         return 0
-    _warm()  # at the service's priority, so that the first block is ready within seconds
+    warm_up()  # the compiled core from its cache, at the service's priority: the first block is not late
     with contextlib.suppress(OSError):
         os.setpriority(os.PRIO_PROCESS, 0, BAND_NICE)
     return serve(Connection(int(argv[0])), int(argv[1]), parent)
